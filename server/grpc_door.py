@@ -230,7 +230,9 @@ class _Stream:
             self.engine.metrics.errors.labels("grpc", "StreamPoses", err.reason).inc()
             code = err.grpc_status.value[0]
             return pb.StreamPosesResponse(
-                error=pb.WindowError(seq=seq, code=code, field=err.field or "", message=err.message)
+                error=pb.WindowError(
+                    seq=seq, code=code, field=err.field or "", message=err.message, reason=err.reason
+                )
             )
         finally:
             self.engine.metrics.stream_in_flight.dec()

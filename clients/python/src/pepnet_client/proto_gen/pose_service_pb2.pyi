@@ -87,16 +87,18 @@ class StreamPosesRequest(_message.Message):
     def __init__(self, window: _Optional[_Union[EventWindow, _Mapping]] = ...) -> None: ...
 
 class WindowError(_message.Message):
-    __slots__ = ("seq", "code", "field", "message")
+    __slots__ = ("seq", "code", "field", "message", "reason")
     SEQ_FIELD_NUMBER: _ClassVar[int]
     CODE_FIELD_NUMBER: _ClassVar[int]
     FIELD_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
     seq: int
     code: int
     field: str
     message: str
-    def __init__(self, seq: _Optional[int] = ..., code: _Optional[int] = ..., field: _Optional[str] = ..., message: _Optional[str] = ...) -> None: ...
+    reason: str
+    def __init__(self, seq: _Optional[int] = ..., code: _Optional[int] = ..., field: _Optional[str] = ..., message: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class StreamPosesResponse(_message.Message):
     __slots__ = ("pose", "error")
