@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from pepnet.server.errors import ServeError
+from pepnet.server.core import ServeError
 from pepnet.server.metrics import Metrics
 from pepnet.server.model import Poses
 

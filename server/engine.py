@@ -13,7 +13,7 @@ import numpy.typing as npt
 
 from pepnet.events import relative_points
 from pepnet.server.batcher import Batcher, Result
-from pepnet.server.errors import ServeError
+from pepnet.server.core import Core, ServeError
 from pepnet.server.metrics import Metrics
 from pepnet.server.model import PoseModel, inspect
 from pepnet.server.settings import ServerSettings
@@ -49,6 +49,7 @@ class Engine:
             num_points=md.num_points,
         )
         self.metrics = Metrics()
+        self.core = Core(settings, self.metrics)
         self.state = State.LOADING
         self.watchers: list[Callable[[State], Awaitable[None]]] = []  # e.g. the gRPC health service
         self.stopping = asyncio.Event()  # set when the doors stop taking new work; open streams end
@@ -123,14 +124,22 @@ class Engine:
 
 
 async def wait_all(futures: list[asyncio.Future[Result]], deadline: float) -> list[Result]:
-    """The results in order, or the first error; past the deadline the windows are given up."""
-    remaining = deadline - asyncio.get_running_loop().time()
+    """The results in order, or the first error; past the deadline the windows are given up.
+
+    The futures are awaited one by one, not gathered: a gather cancelled with its caller (a client
+    that hung up) would leave an exception nobody retrieves, and asyncio would log it."""
     try:
-        return await asyncio.wait_for(asyncio.gather(*futures), max(remaining, 0))
+        async with asyncio.timeout_at(deadline):
+            for f in futures:
+                await f
+        return [f.result() for f in futures]
     except TimeoutError:
         raise ServeError(
             "deadline", "server: the request's deadline passed before its poses were ready"
         ) from None
     finally:
         for f in futures:
-            f.cancel()  # no-op for the answered ones; the batcher skips the rest
+            if not f.done():
+                f.cancel()  # the batcher skips it
+            elif not f.cancelled():
+                f.exception()  # read: the first error is the answer, the others are not lost in the log

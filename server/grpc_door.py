@@ -11,12 +11,10 @@ ends with UNAVAILABLE.
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
-import time
 from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import grpc
 from google.protobuf.message import DecodeError
@@ -25,14 +23,14 @@ from grpc_reflection.v1alpha import reflection
 
 from pepnet.server import wire
 from pepnet.server.batcher import Result
+from pepnet.server.core import Call, ServeError, unauthenticated
 from pepnet.server.engine import Engine, State, wait_all
-from pepnet.server.errors import ServeError
-from pepnet.server.logs import new_request_id, request_id
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 from pepnet.server.proto_gen import pose_service_pb2_grpc as pb_grpc
 from pepnet.server.validation import Window, require_model
 
 log = logging.getLogger("pepnet.server")
+Reply = TypeVar("Reply")
 SERVICE = pb.DESCRIPTOR.services_by_name["PoseService"].full_name
 HEALTH_METHODS = {
     "/grpc.health.v1.Health/Check",
@@ -45,97 +43,83 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
     def __init__(self, engine: Engine):
         self.engine = engine
 
-    async def _begin(self, context: grpc.aio.ServicerContext) -> str:
+    async def _start(self, method: str, context: grpc.aio.ServicerContext) -> Call:
         metadata = dict(context.invocation_metadata() or ())
-        rid = new_request_id(metadata.get("x-request-id"))
-        request_id.set(rid)  # each RPC runs in its own task, so this stays with this call
-        await context.send_initial_metadata((("x-request-id", rid),))
-        return rid
+        call = self.engine.core.start("grpc", method, metadata.get("x-request-id"))
+        await context.send_initial_metadata((("x-request-id", call.request_id),))
+        return call
 
-    def _done(self, method: str, code: grpc.StatusCode, start: float, windows: int = 0) -> None:
-        m = self.engine.metrics
-        elapsed = time.perf_counter() - start
-        m.requests.labels("grpc", method, code.name).inc()
-        m.request_seconds.labels("grpc", method).observe(elapsed)
-        if windows:
-            m.windows.labels("grpc", method).inc(windows)
-        if self.engine.settings.access_log:
-            log.info(
-                "request",
-                extra={
-                    "door": "grpc",
-                    "method": method,
-                    "status": code.name,
-                    "windows": windows,
-                    "ms": round(elapsed * 1e3, 3),
-                },
-            )
-
-    async def _fail(
-        self, method: str, err: ServeError, context: grpc.aio.ServicerContext, start: float
-    ) -> None:
-        self.engine.metrics.errors.labels("grpc", method, err.reason).inc()
-        self._done(method, err.grpc_status, start)
-        trailer = (("pepnet-reason", err.reason),) + ((("pepnet-field", err.field),) if err.field else ())
-        await context.abort(err.grpc_status, err.message, trailer)
+    async def _unary(
+        self, method: str, context: grpc.aio.ServicerContext, work: Callable[[Call], Awaitable[Reply]]
+    ) -> Reply:
+        call = await self._start(method, context)
+        try:
+            reply = await work(call)
+        except asyncio.CancelledError:
+            call.finish("CANCELLED")
+            raise
+        except Exception as exc:
+            err = call.fail(exc)
+            call.finish(err.grpc_status.name)
+            await context.abort(err.grpc_status, err.message, err.trailers())
+        call.finish("OK")
+        return reply
 
     async def Predict(
         self, request: pb.PredictRequest, context: grpc.aio.ServicerContext
     ) -> pb.PredictResponse:
-        start = time.perf_counter()
-        await self._begin(context)
         engine = self.engine
-        self.engine.metrics.in_flight.labels("grpc").inc()
-        try:
+
+        async def work(call: Call) -> pb.PredictResponse:
             if isinstance(request, Malformed):
                 raise ServeError("malformed", request.message, "message")
             require_model(request.model, engine.settings.model_name)
             windows = wire.windows_from_request(request, engine.limits)
             results = await engine.predict(windows, engine.deadline(context.time_remaining()))
-        except ServeError as err:
-            await self._fail("Predict", err, context, start)  # raises: abort ends the call
-        finally:
-            self.engine.metrics.in_flight.labels("grpc").dec()
-        self._done("Predict", grpc.StatusCode.OK, start, len(windows))
-        return wire.predict_response(windows, results, engine.settings.model_name)
+            call.windows = len(windows)
+            return wire.predict_response(windows, results, engine.settings.model_name)
+
+        return await self._unary("Predict", context, work)
 
     async def GetModelInfo(
         self, request: pb.GetModelInfoRequest, context: grpc.aio.ServicerContext
     ) -> pb.ModelInfo:
-        start = time.perf_counter()
-        await self._begin(context)
-        self._done("GetModelInfo", grpc.StatusCode.OK, start)
-        return pb.ModelInfo(**self.engine.info())
+        async def work(call: Call) -> pb.ModelInfo:
+            return pb.ModelInfo(**self.engine.info())
+
+        return await self._unary("GetModelInfo", context, work)
 
     async def StreamPoses(
         self, request_iterator: AsyncIterator[pb.StreamPosesRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.StreamPosesResponse]:
-        start = time.perf_counter()
-        await self._begin(context)
-        stream = _Stream(self.engine, request_iterator, context)
+        call = await self._start("StreamPoses", context)
+        stream = _Stream(self.engine, call, request_iterator, context)
         m = self.engine.metrics
         m.open_streams.inc()
-        code = grpc.StatusCode.OK
+        failed: ServeError | None = None
+        status = "OK"
         try:
             async for response in stream.responses():
                 yield response
             if stream.drained:
-                code = grpc.StatusCode.UNAVAILABLE
-                context.set_code(code)
+                status = "UNAVAILABLE"
+                context.set_code(grpc.StatusCode.UNAVAILABLE)
                 context.set_details(
                     f"server: shutting down; all {stream.read} windows read were answered, "
                     "send later windows to another server"
                 )
         except asyncio.CancelledError:
-            code = grpc.StatusCode.CANCELLED
+            status = "CANCELLED"
             raise
+        except Exception as exc:
+            failed = call.fail(exc)
+            status = failed.grpc_status.name
         finally:
             m.open_streams.dec()
             await stream.close()
-            self._done("StreamPoses", code, start, stream.answered)
-            log.info(
-                "stream closed", extra={"windows_read": stream.read, "windows_answered": stream.answered}
-            )
+            call.finish(status, windows_read=stream.read)
+        if failed is not None:
+            await context.abort(failed.grpc_status, failed.message, failed.trailers())
 
 
 class _Stream:
@@ -144,10 +128,11 @@ class _Stream:
     def __init__(
         self,
         engine: Engine,
+        call: Call,
         requests: AsyncIterator[pb.StreamPosesRequest],
         context: grpc.aio.ServicerContext,
     ):
-        self.engine, self.context = engine, context
+        self.engine, self.call, self.context = engine, call, context
         self.requests = requests.__aiter__()
         self.slots = asyncio.Semaphore(engine.settings.stream_max_in_flight)
         # per window read: (window, its future, its deadline), or (seq, the error that refused it)
@@ -156,7 +141,7 @@ class _Stream:
         self.reading = False  # the reader waits for the next window (none of it is ours yet)
         self.finished = False  # the client closed its side, or the reader stopped
         self.drained = False
-        self.read = self.answered = 0
+        self.read = 0
         self.reader = asyncio.get_running_loop().create_task(self._read())
 
     async def _read(self) -> None:
@@ -200,6 +185,9 @@ class _Stream:
                     yield await self._answer(self.pending.popleft())
                     continue
                 if self.finished:
+                    error = self.reader.exception() if not self.reader.cancelled() else None
+                    if error is not None:  # not a window's fault: the stream ends INTERNAL, logged
+                        raise error
                     return
                 if self.engine.stopping.is_set() and self.reading:
                     self.drained = True  # nothing read is unanswered; the window being received is not ours
@@ -223,11 +211,11 @@ class _Stream:
                 seq = window.seq
                 try:
                     (result,) = await wait_all([future], deadline)
-                    self.answered += 1
+                    self.call.windows += 1
                     return pb.StreamPosesResponse(pose=wire.pose_message(window, result))
                 except ServeError as failed:
                     err = failed
-            self.engine.metrics.errors.labels("grpc", "StreamPoses", err.reason).inc()
+            self.call.refused(err)
             code = err.grpc_status.value[0]
             return pb.StreamPosesResponse(
                 error=pb.WindowError(
@@ -282,10 +270,11 @@ def pose_handlers(servicer: PoseServicer) -> grpc.GenericRpcHandler:
 
 
 class TokenInterceptor(grpc.aio.ServerInterceptor):
-    """Bearer token in the `authorization` metadata, compared in constant time."""
+    """The core's bearer-token check on every method but the open ones; a refusal is logged and
+    counted like any other call."""
 
-    def __init__(self, token: str, open_methods: set[str], engine: Engine):
-        self.token, self.open_methods, self.engine = token.encode(), open_methods, engine
+    def __init__(self, engine: Engine, open_methods: set[str]):
+        self.core, self.open_methods = engine.core, open_methods
 
     async def intercept_service(
         self,
@@ -296,36 +285,32 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
         method = details.method
         if handler is None or method in self.open_methods or method.startswith("/grpc.reflection."):
             return handler
-        scheme, _, given = str(dict(details.invocation_metadata or ()).get("authorization", "")).partition(
-            " "
-        )
-        if scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), self.token):
+        metadata = {k: v for k, v in details.invocation_metadata or () if isinstance(v, str)}
+        if self.core.authorised(metadata.get("authorization")):
             return handler
-        self.engine.metrics.errors.labels("grpc", method.rsplit("/", 1)[-1], "unauthenticated").inc()
-        return _deny(handler)
+        return self._deny(handler, method.rsplit("/", 1)[-1], metadata.get("x-request-id"))
 
+    def _deny(
+        self, handler: grpc.RpcMethodHandler[Any, Any], method: str, rid: str | None
+    ) -> grpc.RpcMethodHandler[Any, Any]:
+        async def deny(request: Any, context: grpc.aio.ServicerContext) -> Any:
+            call = self.core.start("grpc", method, rid)
+            err = call.fail(unauthenticated(" (metadata 'authorization: Bearer <token>')"))
+            call.finish(err.grpc_status.name)
+            await context.abort(err.grpc_status, err.message, err.trailers())
 
-def _deny(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
-    message = "authorization: a valid bearer token is required (metadata 'authorization: Bearer <token>')"
-
-    async def unary(request: Any, context: grpc.aio.ServicerContext) -> Any:
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
-
-    async def streaming(requests: Any, context: grpc.aio.ServicerContext) -> Any:
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
-
-    kinds = {
-        (False, False): grpc.unary_unary_rpc_method_handler,
-        (False, True): grpc.unary_stream_rpc_method_handler,
-        (True, False): grpc.stream_unary_rpc_method_handler,
-        (True, True): grpc.stream_stream_rpc_method_handler,
-    }
-    make = kinds[(handler.request_streaming, handler.response_streaming)]
-    return make(
-        streaming if handler.request_streaming else unary,
-        request_deserializer=handler.request_deserializer,
-        response_serializer=handler.response_serializer,
-    )
+        kinds = {
+            (False, False): grpc.unary_unary_rpc_method_handler,
+            (False, True): grpc.unary_stream_rpc_method_handler,
+            (True, False): grpc.stream_unary_rpc_method_handler,
+            (True, True): grpc.stream_stream_rpc_method_handler,
+        }
+        make = kinds[(handler.request_streaming, handler.response_streaming)]
+        return make(
+            deny,
+            request_deserializer=handler.request_deserializer,
+            response_serializer=handler.response_serializer,
+        )
 
 
 def grpc_options(engine: Engine) -> list[tuple[str, Any]]:
@@ -352,9 +337,7 @@ async def create_grpc_server(engine: Engine) -> tuple[grpc.aio.Server, int]:
     """The server (not started; health NOT_SERVING until the engine is ready) and its bound port."""
     s = engine.settings
     open_methods = HEALTH_METHODS if s.auth_open_health else set()
-    interceptors = (
-        [TokenInterceptor(s.auth_token.get_secret_value(), open_methods, engine)] if s.auth_token else []
-    )
+    interceptors = [TokenInterceptor(engine, open_methods)] if s.auth_token else []
     server = grpc.aio.server(interceptors=interceptors, options=grpc_options(engine))
     server.add_generic_rpc_handlers((pose_handlers(PoseServicer(engine)),))
 

@@ -19,8 +19,8 @@ from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pepnet import __version__
+from pepnet.server.core import ServeError, invalid
 from pepnet.server.engine import Engine, State, wait_all
-from pepnet.server.errors import ServeError, invalid
 from pepnet.server.httputil import json_response, read_body
 from pepnet.server.model import INPUT, OUTPUTS
 from pepnet.server.validation import Limits, check_count, check_points, require_model

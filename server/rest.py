@@ -3,9 +3,7 @@
 
 from __future__ import annotations
 
-import hmac
-import logging
-import time
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -16,17 +14,16 @@ from starlette.types import Message, Receive, Scope, Send
 
 from pepnet import __version__
 from pepnet.server import wire
+from pepnet.server.core import RETRY, Call, ServeError, invalid, unauthenticated
 from pepnet.server.engine import Engine
-from pepnet.server.errors import ServeError, invalid
 from pepnet.server.httputil import json_response, parse_json, read_body
-from pepnet.server.logs import new_request_id, request_id
 from pepnet.server.oip import oip_router
 from pepnet.server.validation import PoseRequestJSON, WindowJSON, require_model, windows_from_json
 
-log = logging.getLogger("pepnet.server")
 PROTOBUF = "application/x-protobuf"
 PROTOBUF_TYPES = {PROTOBUF, "application/protobuf", "application/vnd.google.protobuf"}
 HEALTH_PATHS = {"/v2/health/live", "/v2/health/ready"}
+OPEN_MODEL_READY = re.compile(r"/v2/models/[^/]+/ready")  # a health check too (open-health rule)
 DOC_PATHS = {"/docs", "/docs/oauth2-redirect", "/openapi.json", "/redoc"}
 
 
@@ -70,17 +67,11 @@ def create_app(engine: Engine) -> Gate:
     app.state.engine = engine
 
     @app.exception_handler(ServeError)
-    async def serve_error(request: Request, err: ServeError) -> Response:
-        engine.metrics.errors.labels("rest", route_of(request.scope), err.reason).inc()
-        headers = {"Retry-After": "1"} if err.reason in ("queue_full", "not_ready") else None
-        return json_response(err.to_json(), err.http_status, headers)
-
     @app.exception_handler(Exception)
-    async def unexpected(request: Request, err: Exception) -> Response:
-        log.exception("unexpected error", extra={"path": request.url.path})
-        return await serve_error(
-            request, ServeError("internal", f"server: internal error ({type(err).__name__})")
-        )
+    async def failed(request: Request, exc: Exception) -> Response:
+        call: Call = request.state.call
+        call.route = route_of(request.scope)
+        return error_response(call.fail(exc))
 
     @app.post(
         "/v1/poses",
@@ -174,65 +165,53 @@ def route_of(scope: Scope) -> str:
 
 
 class Gate:
-    """Pure ASGI (no per-request task): request id, bearer token, access log and request metrics."""
+    """Pure ASGI (no per-request task) in front of every route: the core's call for each request
+    (request id, bearer token, metrics, access line) and a JSON answer for any error."""
 
     def __init__(self, app: FastAPI, engine: Engine):
-        self.app, self.engine = app, engine
+        self.app, self.core = app, engine.core
         s = engine.settings
-        self.token = s.auth_token.get_secret_value().encode() if s.auth_token else None
         self.open_paths = DOC_PATHS | (HEALTH_PATHS if s.auth_open_health else set())
         self.open_paths |= {"/metrics"} if s.auth_open_metrics else set()
+        self.open_health = s.auth_open_health
 
-    def authorised(self, headers: Headers) -> bool:
-        if self.token is None:
-            return True
-        scheme, _, given = headers.get("authorization", "").partition(" ")
-        return scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), self.token)
+    def is_open(self, path: str) -> bool:
+        return path in self.open_paths or (self.open_health and OPEN_MODEL_READY.fullmatch(path) is not None)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         headers = Headers(scope=scope)
-        rid = new_request_id(headers.get("x-request-id"))
-        reset = request_id.set(rid)
-        status = 500
-        m = self.engine.metrics
-        start = time.perf_counter()
+        call = self.core.start("rest", "unmatched", headers.get("x-request-id"))
+        scope.setdefault("state", {})["call"] = call
+        status = 0
 
         async def send_with_id(message: Message) -> None:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = message["status"]
-                message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode())]
+                message["headers"] = [
+                    *message.get("headers", []),
+                    (b"x-request-id", call.request_id.encode()),
+                ]
             await send(message)
 
-        m.in_flight.labels("rest").inc()
         try:
-            if scope["path"] in self.open_paths or self.authorised(headers):
-                await self.app(scope, receive, send_with_id)
-            else:
-                m.errors.labels("rest", "unmatched", "unauthenticated").inc()
-                err = ServeError(
-                    "unauthenticated", "authorization: a valid bearer token is required", "authorization"
-                )
-                reply = json_response(err.to_json(), 401, {"WWW-Authenticate": 'Bearer realm="pepnet"'})
-                await reply(scope, receive, send_with_id)
+            if not self.is_open(scope["path"]) and not self.core.authorised(headers.get("authorization")):
+                raise unauthenticated()
+            await self.app(scope, receive, send_with_id)
+        except Exception as exc:
+            # Starlette re-raises what its 500 handler already answered and logged: drop it here
+            if not status:
+                await error_response(call.fail(exc))(scope, receive, send_with_id)
         finally:
-            elapsed = time.perf_counter() - start
-            route = route_of(scope)
-            m.in_flight.labels("rest").dec()
-            m.requests.labels("rest", route, str(status)).inc()
-            m.request_seconds.labels("rest", route).observe(elapsed)
-            if self.engine.settings.access_log:
-                log.info(
-                    "request",
-                    extra={
-                        "door": "rest",
-                        "method": scope["method"],
-                        "path": scope["path"],
-                        "status": status,
-                        "ms": round(elapsed * 1e3, 3),
-                    },
-                )
-            request_id.reset(reset)
+            call.route = route_of(scope)
+            call.finish(str(status or 500), method=scope["method"], path=scope["path"])
+
+
+def error_response(err: ServeError) -> Response:
+    headers = {"Retry-After": "1"} if err.reason in RETRY else {}
+    if err.reason == "unauthenticated":
+        headers["WWW-Authenticate"] = 'Bearer realm="pepnet"'
+    return json_response(err.to_json(), err.http_status, headers)

@@ -21,8 +21,8 @@ import grpc
 import uvicorn
 
 from pepnet.server import logs
+from pepnet.server.core import ServeError
 from pepnet.server.engine import Engine, State
-from pepnet.server.errors import ServeError
 from pepnet.server.grpc_door import create_grpc_server
 from pepnet.server.model import ModelError
 from pepnet.server.rest import create_app

@@ -15,7 +15,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from pepnet.server.errors import ServeError, invalid
+from pepnet.server.core import ServeError, invalid
 
 # The little-endian layout of the byte fields (proto/pepnet/v1/pose_service.proto).
 DTYPES: dict[str, np.dtype[Any]] = {

@@ -9,7 +9,7 @@ import numpy.typing as npt
 from google.protobuf.message import DecodeError
 
 from pepnet.server.batcher import Result
-from pepnet.server.errors import ServeError
+from pepnet.server.core import ServeError
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 from pepnet.server.validation import Limits, Window, check_count, window_from_bytes
 

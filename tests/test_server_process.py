@@ -46,9 +46,10 @@ def test_sigterm_during_a_stream_answers_every_window_read():
                         server.proc.send_signal(signal.SIGTERM)
         assert err.value.code() == grpc.StatusCode.UNAVAILABLE and "shutting down" in err.value.details()
         assert server.proc.wait(60) == 0
-        (closed,) = server.logs("stream closed")
+        (closed,) = [line for line in server.logs("request") if line["route"] == "StreamPoses"]
         assert seqs == list(range(len(seqs)))  # in order, no gap
-        assert closed["windows_read"] == closed["windows_answered"] == len(seqs) >= 40
+        assert closed["status"] == "UNAVAILABLE"
+        assert closed["windows_read"] == closed["windows"] == len(seqs) >= 40
         assert [line["state"] for line in server.logs("state")] == ["ready", "draining", "stopped"]
     finally:
         server.close()
