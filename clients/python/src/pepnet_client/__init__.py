@@ -13,7 +13,8 @@ See docs/CLIENTS.md.
 
 from pepnet_client.client import PoseClient
 from pepnet_client.pose import Pose, PoseError
+from pepnet_client.session import Backoff, StreamSession, StreamStats
 from pepnet_client.windower import Window, Windower
 
-__all__ = ["Pose", "PoseClient", "PoseError", "Window", "Windower"]
+__all__ = ["Backoff", "Pose", "PoseClient", "PoseError", "StreamSession", "StreamStats", "Window", "Windower"]
 __version__ = "0.1.0"

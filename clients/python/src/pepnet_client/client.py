@@ -2,20 +2,25 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+import random
+import time
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Literal
 
 import grpc
 import httpx
 from google.protobuf import json_format
 
-from pepnet_client.pose import Pose, PoseError
+from pepnet_client.pose import Pose, PoseError, retry_after
 from pepnet_client.proto_gen import pose_service_pb2 as pb
 from pepnet_client.proto_gen import pose_service_pb2_grpc as pb_grpc
+from pepnet_client.session import StreamSession
 from pepnet_client.windower import Window
 
 PROTOBUF = "application/x-protobuf"
 Transport = Literal["grpc", "protobuf", "json"]
+# Refusals worth another try: the server's queue is full, it is loading or draining, or unreachable.
+BUSY = {"queue_full", "not_ready", "resource_exhausted", "unavailable"}
 
 
 class PoseClient:
@@ -23,9 +28,15 @@ class PoseClient:
     `grpc_target` (e.g. "127.0.0.1:50051"), or both.
 
     `token`: the server's bearer token, if it requires one. `timeout_s`: the
-    deadline of each call (gRPC deadline, or the REST read timeout and the
-    server's `X-Timeout-Ms`). `grpc_credentials`: for a TLS server
-    (`grpc.ssl_channel_credentials()`); REST TLS follows the URL's scheme.
+    deadline of each call, retries included (gRPC deadline, or the REST timeout
+    and the server's `X-Timeout-Ms`); in a stream, the time each window has to
+    be answered. `grpc_credentials`: for a TLS server
+    (`grpc.ssl_channel_credentials(root_certificates=...)`). `verify`: REST TLS,
+    a CA bundle path (or an `ssl.SSLContext`, or False). `retries`: how often a
+    call refused with 429 / RESOURCE_EXHAUSTED or 503 / UNAVAILABLE is tried
+    again, after the server's Retry-After or a jittered exponential backoff.
+    `wait_for_ready`: gRPC calls wait for the channel to connect (within their
+    deadline) instead of failing at once.
     """
 
     def __init__(
@@ -36,12 +47,23 @@ class PoseClient:
         token: str | None = None,
         timeout_s: float = 10.0,
         grpc_credentials: grpc.ChannelCredentials | None = None,
+        verify: Any = True,
+        retries: int = 2,
+        wait_for_ready: bool = False,
     ):
         if url is None and grpc_target is None:
             raise ValueError("url, grpc_target: give the server's REST URL, its gRPC target, or both")
-        self.timeout_s = timeout_s
+        if retries < 0:
+            raise ValueError(f"retries: must be >= 0, got {retries}")
+        self.timeout_s, self.retries, self.wait_for_ready = timeout_s, retries, wait_for_ready
+        self._grpc_target, self._grpc_credentials = grpc_target, grpc_credentials
+        self._rng = random.Random()
         self._auth = (("authorization", f"Bearer {token}"),) if token else ()
-        self._http = httpx.Client(base_url=url, headers=dict(self._auth), timeout=timeout_s) if url else None
+        self._http = (
+            httpx.Client(base_url=url, headers=dict(self._auth), timeout=timeout_s, verify=verify)
+            if url
+            else None
+        )
         self._channel = None
         self._stub = None
         if grpc_target is not None:
@@ -75,10 +97,12 @@ class PoseClient:
         via = via or ("grpc" if self._stub is not None else "protobuf")
         if via == "grpc":
             request = pb.PredictRequest(windows=[w.encode() for w in batch])
-            try:
-                reply = self._grpc().Predict(request, timeout=self.timeout_s, metadata=self._auth)
-            except grpc.RpcError as err:
-                raise PoseError.from_rpc(err) from None
+            stub = self._grpc()
+            reply = self._retrying(
+                lambda left: stub.Predict(
+                    request, timeout=left, metadata=self._auth, wait_for_ready=self.wait_for_ready
+                )
+            )
             return [Pose.from_message(p) for p in reply.poses]
         if via == "protobuf":
             body = pb.PredictRequest(windows=[w.encode() for w in batch]).SerializeToString()
@@ -92,34 +116,82 @@ class PoseClient:
     def model_info(self) -> pb.ModelInfo:
         """The served model and the server's limits (N, sensor size, min/max events, ...)."""
         if self._stub is not None:
-            try:
-                return self._stub.GetModelInfo(
-                    pb.GetModelInfoRequest(), timeout=self.timeout_s, metadata=self._auth
+            stub = self._stub
+            return self._retrying(
+                lambda left: stub.GetModelInfo(
+                    pb.GetModelInfoRequest(),
+                    timeout=left,
+                    metadata=self._auth,
+                    wait_for_ready=self.wait_for_ready,
                 )
-            except grpc.RpcError as err:
-                raise PoseError.from_rpc(err) from None
+            )
         r = self._request("GET", "/v1/model")
         return json_format.ParseDict(r.json(), pb.ModelInfo(), ignore_unknown_fields=True)
 
     # --- a stream of windows ------------------------------------------------------------------
 
-    def stream(self, windows: Iterable[Window]) -> Iterator[Pose | PoseError]:
-        """gRPC StreamPoses: one answer per window, in order, as they come.
+    def stream(
+        self,
+        windows: Iterable[Window],
+        *,
+        fallback_targets: Sequence[str] = (),
+        window_timeout_s: float | Literal["client"] | None = "client",
+        **options: Any,
+    ) -> StreamSession:
+        """gRPC StreamPoses as a resumable session: one answer per window, in order, exactly once.
 
         A window the server refuses yields a PoseError (its `seq` says which)
-        and the stream goes on; a failure of the stream itself raises
-        PoseError. Windows are read from `windows` lazily, as the server takes
-        them, so a generator fed by a Windower streams in real time.
+        and the stream goes on. When the server drains, dies or restarts, the
+        session reconnects (to this client's target, then `fallback_targets` in
+        turn) and resends the unanswered windows; a window not answered within
+        `window_timeout_s` (by default this client's `timeout_s`) yields
+        PoseError(reason="gave_up"). Windows are pulled from `windows` lazily,
+        at most `max_in_flight` unanswered. `options`: see StreamSession
+        (max_in_flight, policy="latest", timeout_s for the whole stream, backoff,
+        max_failures). Use it in a `with` block, or just break out of the loop:
+        either cancels the call at once.
         """
-        requests = (pb.StreamPosesRequest(window=w.encode()) for w in windows)
-        try:
-            for answer in self._grpc().StreamPoses(requests, metadata=self._auth):
-                if answer.HasField("pose"):
-                    yield Pose.from_message(answer.pose)
+        if self._grpc_target is None:
+            raise ValueError("grpc_target: this client was made without a gRPC target")
+        return StreamSession(
+            windows,
+            [self._grpc_target, *fallback_targets],
+            metadata=self._auth,
+            credentials=self._grpc_credentials,
+            window_timeout_s=self.timeout_s if window_timeout_s == "client" else window_timeout_s,
+            **options,
+        )
+
+    def wait_until_ready(self, timeout_s: float = 60.0, *, poll_s: float = 0.1) -> None:
+        """Block until the server says it is ready (gRPC health SERVING, else REST
+        /v2/health/ready 200), or raise PoseError(reason="not_ready") after `timeout_s`."""
+        deadline = time.monotonic() + timeout_s
+        last = "no answer"
+        while True:
+            try:
+                if self._channel is not None:
+                    check: Any = self._channel.unary_unary(
+                        "/grpc.health.v1.Health/Check",
+                        request_serializer=lambda _: b"",  # HealthCheckRequest{service: ""}
+                        response_deserializer=lambda b: b,
+                    )
+                    reply = check(None, timeout=max(0.05, min(1.0, deadline - time.monotonic())))
+                    if reply == b"\x08\x01":  # HealthCheckResponse{status: SERVING}
+                        return
+                    last = "gRPC health: not SERVING"
                 else:
-                    yield PoseError.from_window_error(answer.error)
-        except grpc.RpcError as err:
-            raise PoseError.from_rpc(err) from None
+                    assert self._http is not None
+                    r = self._http.get("/v2/health/ready", timeout=1.0)
+                    if r.status_code == 200:
+                        return
+                    last = f"HTTP {r.status_code}"
+            except grpc.RpcError as err:
+                last = f"gRPC {err.code().name}"  # type: ignore[attr-defined]
+            except httpx.TransportError as err:
+                last = f"{type(err).__name__}"
+            if time.monotonic() + poll_s > deadline:
+                raise PoseError(f"server: not ready within {timeout_s} s (last: {last})", reason="not_ready")
+            time.sleep(poll_s)
 
     # --- plumbing -----------------------------------------------------------------------------
 
@@ -128,17 +200,54 @@ class PoseClient:
             raise ValueError("grpc_target: this client was made without a gRPC target")
         return self._stub
 
+    def _retrying(self, call: Callable[[float], Any]) -> Any:
+        """`call(seconds left)`, again after a busy or not-ready answer while retries and time remain."""
+        deadline = time.monotonic() + self.timeout_s
+        attempt = 0
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                try:
+                    return call(max(0.001, left))
+                except grpc.RpcError as err:
+                    raise PoseError.from_rpc(err) from None
+            except PoseError as err:
+                pause = self._pause(err, attempt)
+                if pause is None or time.monotonic() + pause >= deadline:
+                    raise
+            time.sleep(pause)
+            attempt += 1
+
+    def _pause(self, err: PoseError, attempt: int) -> float | None:
+        """Seconds to wait before trying again, or None: do not retry this error."""
+        busy = err.reason in BUSY or err.http_status in (429, 503)
+        if not busy or attempt >= self.retries:
+            return None
+        backoff = min(2.0, 0.05 * 2**attempt) * self._rng.uniform(0.8, 1.2)
+        return max(backoff, (err.retry_after_s or 0.0) * self._rng.uniform(1.0, 1.2))
+
     def _post(self, path: str, **kwargs: Any) -> httpx.Response:
-        headers = {"X-Timeout-Ms": str(round(self.timeout_s * 1000)), **kwargs.pop("headers", {})}
-        return self._request("POST", path, headers=headers, **kwargs)
+        return self._request("POST", path, **kwargs)
 
     def _request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
         if self._http is None:
             raise ValueError("url: this client was made without a REST URL")
-        try:
-            r = self._http.request(method, path, **kwargs)
-        except httpx.TransportError as err:
-            raise PoseError(f"server: {type(err).__name__}: {err}", reason="unavailable") from None
+        http = self._http
+        extra = kwargs.pop("headers", {})
+
+        def attempt(left: float) -> httpx.Response:
+            headers = dict(extra)
+            if method == "POST":
+                headers["X-Timeout-Ms"] = str(max(1, round(left * 1000)))
+            try:
+                r = http.request(method, path, headers=headers, timeout=left, **kwargs)
+            except httpx.TransportError as err:
+                raise PoseError(f"server: {type(err).__name__}: {err}", reason="unavailable") from None
+            return self._checked(r)
+
+        return self._retrying(attempt)
+
+    def _checked(self, r: httpx.Response) -> httpx.Response:
         if r.is_success:
             return r
         try:
@@ -152,4 +261,5 @@ class PoseClient:
             field=body.get("field"),
             reason=body.get("reason"),
             http_status=r.status_code,
+            retry_after_s=retry_after(r.headers.get("retry-after")),
         )

@@ -46,7 +46,8 @@ class PoseError(Exception):
     (e.g. "windows[1].x"); `reason` the server's error kind (e.g.
     "invalid_argument", "queue_full", "unavailable"); `http_status` or
     `grpc_code` what the door answered; `seq` the window's number for an error
-    inside a stream.
+    inside a stream; `retry_after_s` the server's hint (REST `Retry-After`,
+    gRPC `retry-after` trailer) when it was busy or not ready.
     """
 
     def __init__(
@@ -58,10 +59,12 @@ class PoseError(Exception):
         http_status: int | None = None,
         grpc_code: grpc.StatusCode | None = None,
         seq: int | None = None,
+        retry_after_s: float | None = None,
     ):
         super().__init__(message)
         self.message, self.field, self.reason = message, field, reason
         self.http_status, self.grpc_code, self.seq = http_status, grpc_code, seq
+        self.retry_after_s = retry_after_s
 
     def __repr__(self) -> str:
         return f"PoseError({self.message!r}, field={self.field!r}, reason={self.reason!r})"
@@ -74,11 +77,27 @@ class PoseError(Exception):
         code = call.code()
         reason = trailer.get("pepnet-reason") or code.name.lower()
         return cls(
-            call.details() or code.name, field=trailer.get("pepnet-field"), reason=reason, grpc_code=code
+            call.details() or code.name,
+            field=trailer.get("pepnet-field"),
+            reason=reason,
+            grpc_code=code,
+            retry_after_s=retry_after(trailer.get("retry-after")),
         )
 
     @classmethod
     def from_window_error(cls, e: pb.WindowError) -> PoseError:
         """One window of a stream refused (the stream goes on)."""
         code = next((c for c in grpc.StatusCode if c.value[0] == e.code), grpc.StatusCode.UNKNOWN)
-        return cls(e.message, field=e.field or None, reason=code.name.lower(), grpc_code=code, seq=e.seq)
+        reason = getattr(e, "reason", "") or code.name.lower()  # the server's reason, where the wire has it
+        return cls(e.message, field=e.field or None, reason=reason, grpc_code=code, seq=e.seq)
+
+
+def retry_after(value: str | bytes | None) -> float | None:
+    """Seconds from a Retry-After value (delay-seconds; an HTTP date is not worth parsing here)."""
+    if value is None:
+        return None
+    try:
+        seconds = float(value)
+    except ValueError:
+        return None
+    return seconds if seconds >= 0 else None

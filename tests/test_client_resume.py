@@ -1,0 +1,217 @@
+"""The Python SDK's resumable streams against real `pepnet serve` processes: a server drained by SIGTERM
+and another killed by SIGKILL in the middle of one stream of 2,000 windows, the first restarted on its
+port; every window answered exactly once, in order, with onnxruntime's pose. Then backpressure, the
+"latest" policy, deadlines and given-up windows, the caller's exceptions, and leaving a stream early."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import grpc
+import numpy as np
+import pytest
+from client_support import Server, stream_windows
+from server_support import ServerThread, metric, real_windows
+
+from pepnet_client import Backoff, Pose, PoseClient, PoseError, StreamSession, Window
+
+COUNT = 2000
+
+
+def as_windows(events: list[dict[str, np.ndarray]]) -> list[Window]:
+    return [Window.of(w["t"], w["x"], w["y"], w["p"], seq=i) for i, w in enumerate(events)]
+
+
+def pose_row(p: Pose) -> list[float]:
+    return [*p.translation, *p.quaternion, *p.euler]
+
+
+def test_sigterm_and_sigkill_mid_stream_every_window_answered_exactly_once():
+    events, expected = stream_windows(COUNT)
+    windows = as_windows(events)
+    a, b = Server().start(wait=False), Server().start(wait=False)
+    for s in (a, b):
+        assert s.process is not None
+        s.process.wait_for("ready")
+    restarted: list[Server] = []
+    pulled = []
+
+    def source():
+        for w in windows:
+            pulled.append(w.seq)
+            yield w
+
+    answers: list[Pose | PoseError] = []
+    try:
+        with PoseClient(grpc_target=a.target) as client:
+            session = client.stream(
+                source(), fallback_targets=[b.target], window_timeout_s=120, max_in_flight=32,
+                backoff=Backoff(initial_s=0.05, max_s=0.5),
+            )  # fmt: skip
+            with session:
+                for answer in session:
+                    answers.append(answer)
+                    if len(answers) == 500:  # drain A: it answers what it read and ends the stream
+                        assert a.process is not None
+                        a.process.proc.send_signal(signal.SIGTERM)
+                    if len(answers) == 1200:  # B is now serving the stream: kill it, start A again
+                        assert a.process is not None and b.process is not None
+                        assert a.process.proc.wait(30) == 0
+                        b.process.proc.kill()
+                        restarted.append(a.start(wait=False))
+                stats = session.stats
+    finally:
+        a.close()
+        b.close()
+    assert all(isinstance(x, Pose) for x in answers), [x for x in answers if not isinstance(x, Pose)][:3]
+    assert [x.seq for x in answers] == list(range(COUNT))  # each window once, in order, none lost
+    assert [x.timestamp_us for x in answers] == [w.timestamp_us for w in windows]
+    np.testing.assert_allclose([pose_row(x) for x in answers], expected, atol=1e-5)
+    assert pulled == list(range(COUNT))  # each window taken from the caller once
+    assert stats.gave_up == 0 and stats.poses == COUNT
+    assert stats.targets[:2] == [a.target, b.target] and stats.targets[-1] == a.target
+    assert stats.resent > 0  # the windows B had taken when it died went again to the restarted A
+    assert stats.max_buffered <= 32
+    assert a.process is not None and any(a.process.logs("ready"))
+
+
+@pytest.fixture(scope="module")
+def server():
+    s = ServerThread(max_windows=8, stream_max_in_flight=4)
+    yield s
+    s.stop()
+
+
+def test_backpressure_pulls_lazily_and_bounds_the_buffer(server):
+    windows = as_windows(real_windows())[:10]
+    pulled = []
+    peak = 0
+
+    def source():
+        for w in windows * 6:
+            pulled.append(w.seq)
+            yield w
+
+    with PoseClient(grpc_target=server.target) as client:
+        session = client.stream(source(), max_in_flight=3)
+        got = 0
+        for answer in session:
+            assert isinstance(answer, Pose)
+            got += 1
+            peak = max(peak, len(pulled) - got)
+            if got == 20:
+                time.sleep(0.3)  # a slow consumer: nothing more is pulled meanwhile
+                assert len(pulled) - got <= 3
+        assert got == 60 and session.stats.max_buffered <= 3 and peak <= 3
+
+
+def test_latest_policy_drops_stale_windows_and_counts_them(server):
+    windows = as_windows(real_windows())
+    total = 300
+
+    def camera():  # produces far faster than the server answers
+        for i in range(total):
+            w = windows[i % len(windows)]
+            yield Window(w.t, w.x, w.y, w.p, seq=i)
+            time.sleep(0.0005)
+
+    with PoseClient(grpc_target=server.target) as client:
+        session = client.stream(camera(), policy="latest", max_in_flight=2, max_unsent=1)
+        seqs = [a.seq for a in session if isinstance(a, Pose)]
+    stats = session.stats
+    assert stats.dropped > 0 and len(seqs) + stats.dropped == total
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    assert seqs[-1] == total - 1  # the newest window is never dropped
+
+
+def test_windows_given_up_after_their_deadline_are_reported_by_seq():
+    windows = as_windows(real_windows())[:5]
+    gone = Server()  # ports nobody listens on
+    with PoseClient(grpc_target=gone.target) as client:
+        t0 = time.monotonic()
+        answers = list(client.stream(iter(windows), window_timeout_s=0.5, max_in_flight=8))
+    assert time.monotonic() - t0 < 10
+    assert [(type(a), a.seq) for a in answers] == [(PoseError, w.seq) for w in windows]
+    assert all(isinstance(a, PoseError) and a.reason == "gave_up" for a in answers)
+
+
+def test_stream_deadline_and_max_failures():
+    windows = as_windows(real_windows())[:3]
+    gone = Server()
+    with PoseClient(grpc_target=gone.target) as client:
+        session = client.stream(iter(windows), window_timeout_s=None, timeout_s=0.8)
+        got: list[Pose | PoseError] = []
+        with pytest.raises(PoseError) as caught:
+            for a in session:
+                got.append(a)
+        assert caught.value.reason == "deadline_exceeded"
+        assert [a.seq for a in got] == [w.seq for w in windows][: len(got)]
+        assert all(isinstance(a, PoseError) and a.reason == "gave_up" for a in got)
+        with pytest.raises(PoseError, match="connections failed in a row") as caught:
+            list(client.stream(iter(windows), window_timeout_s=None, max_failures=3))
+        assert caught.value.reason == "unavailable"
+
+
+def test_the_callers_exception_comes_through_unchanged_after_the_answers(server):
+    windows = as_windows(real_windows())[:4]
+
+    class CameraUnplugged(RuntimeError):
+        pass
+
+    def source():
+        yield from windows
+        raise CameraUnplugged("usb: device 3 went away")
+
+    answers = []
+    with PoseClient(grpc_target=server.target) as client, pytest.raises(CameraUnplugged, match="device 3"):
+        for a in client.stream(source()):
+            answers.append(a)
+    assert [a.seq for a in answers] == [w.seq for w in windows]  # what was taken was still answered
+
+
+def test_breaking_out_of_a_stream_cancels_it_at_once(server):
+    windows = as_windows(real_windows())
+    stop = threading.Event()
+
+    def endless():
+        i = 0
+        while not stop.is_set():
+            w = windows[i % len(windows)]
+            yield Window(w.t, w.x, w.y, w.p, seq=i)
+            i += 1
+
+    def open_streams() -> float:
+        return metric(server.engine.metrics.render().decode(), "pepnet_open_streams")
+
+    try:
+        with PoseClient(grpc_target=server.target) as client:
+            for n, _ in enumerate(client.stream(endless())):
+                if n == 3:
+                    break
+            deadline = time.monotonic() + 5
+            while open_streams() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert open_streams() == 0
+    finally:
+        stop.set()
+
+
+def test_refused_windows_keep_their_place_and_are_not_retried(server):
+    good = as_windows(real_windows())[:3]
+    bad = Window.of(good[0].t, np.full(len(good[0]), 300), good[0].y, seq=7)
+    with PoseClient(grpc_target=server.target) as client:
+        session = client.stream(iter([good[0], bad, good[1]]))
+        answers = list(session)
+    assert [type(a) for a in answers] == [Pose, PoseError, Pose]
+    err = answers[1]
+    assert isinstance(err, PoseError) and err.seq == 7 and err.grpc_code == grpc.StatusCode.INVALID_ARGUMENT
+    assert session.stats.reconnects == 0 and session.stats.refused == 1
+
+
+def test_session_checks_its_options():
+    with pytest.raises(ValueError, match="max_in_flight: must be at least 1, got 0"):
+        StreamSession([], ["127.0.0.1:1"], max_in_flight=0)
+    with pytest.raises(ValueError, match="policy: must be 'all' or 'latest', got 'newest'"):
+        StreamSession([], ["127.0.0.1:1"], policy="newest")  # type: ignore[arg-type]
