@@ -13,9 +13,8 @@ import grpc
 import numpy as np
 import pytest
 from client_support import Server, stream_windows
-from server_support import ServerThread, metric, real_windows
-
 from pepnet_client import Backoff, Pose, PoseClient, PoseError, StreamSession, Window
+from server_support import ServerThread, metric, real_windows
 
 COUNT = 2000
 
