@@ -228,26 +228,31 @@ def export_model(
         raise typer.BadParameter(str(err)) from None
 
 
+def _setting(name: str) -> str:
+    """A `pepnet serve` flag's help from the setting itself (server/settings.py: the one place of
+    the defaults)."""
+    from pepnet.server.settings import ServerSettings
+
+    field = ServerSettings.model_fields[name]
+    return f"{field.description} (default: {field.default}; PEPNET_{name.upper()})"
+
+
 @app.command()
 def serve(
-    model: Annotated[str | None, typer.Option(help="ONNX model file (default: the bundled model)")] = None,
-    host: Annotated[
-        str | None, typer.Option(help="Listen address of both doors (default: 127.0.0.1)")
-    ] = None,
-    http_port: Annotated[
-        int | None, typer.Option(help="REST port, 0 for any free one (default: 8000)")
-    ] = None,
-    grpc_port: Annotated[
-        int | None, typer.Option(help="gRPC port, 0 for any free one (default: 50051)")
-    ] = None,
-    max_batch: Annotated[int | None, typer.Option(help="Most windows per model call (default: 32)")] = None,
-    max_queue_delay_us: Annotated[
-        int | None, typer.Option(help="Longest wait for a batch to fill (default: 1000)")
-    ] = None,
-    threads: Annotated[int | None, typer.Option(help="onnxruntime intra-op threads, 0: per core")] = None,
-    log_level: Annotated[str | None, typer.Option(help="debug, info, warning or error")] = None,
+    model: Annotated[str | None, typer.Option(help=_setting("model"))] = None,
+    host: Annotated[str | None, typer.Option(help=_setting("host"))] = None,
+    http_port: Annotated[int | None, typer.Option(help=_setting("http_port"))] = None,
+    grpc_port: Annotated[int | None, typer.Option(help=_setting("grpc_port"))] = None,
+    max_batch: Annotated[int | None, typer.Option(help=_setting("max_batch"))] = None,
+    max_queue_delay_us: Annotated[int | None, typer.Option(help=_setting("max_queue_delay_us"))] = None,
+    threads: Annotated[int | None, typer.Option(help=_setting("intra_op_threads"))] = None,
+    log_level: Annotated[str | None, typer.Option(help=_setting("log_level"))] = None,
 ) -> None:
     """Serve poses over REST and gRPC (settings: these flags, PEPNET_* variables, docs/SERVER.md)."""
+    import os
+
+    # grpc core prints its own (non-JSON) lines to stderr unless told not to before it loads
+    os.environ.setdefault("GRPC_VERBOSITY", "NONE")
     from pydantic import ValidationError
 
     from pepnet.server.runner import serve as run_server

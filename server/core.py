@@ -51,12 +51,20 @@ KINDS: dict[str, tuple[int, grpc.StatusCode]] = {
     "queue_full": (429, grpc.StatusCode.RESOURCE_EXHAUSTED),
     "over_budget": (429, grpc.StatusCode.RESOURCE_EXHAUSTED),  # the memory budget for windows is spent
     "too_many_connections": (503, grpc.StatusCode.RESOURCE_EXHAUSTED),
+    "too_many_streams": (503, grpc.StatusCode.RESOURCE_EXHAUSTED),
     "not_ready": (503, grpc.StatusCode.UNAVAILABLE),  # loading, draining or stopped
     "timeout": (408, grpc.StatusCode.DEADLINE_EXCEEDED),  # the client was too slow sending its request
     "deadline": (504, grpc.StatusCode.DEADLINE_EXCEEDED),
+    "cancelled": (499, grpc.StatusCode.CANCELLED),  # the client hung up first (nginx's 499)
     "internal": (500, grpc.StatusCode.INTERNAL),
 }
-RETRY = {"queue_full", "over_budget", "too_many_connections", "not_ready"}  # answered with Retry-After
+RETRY = {
+    "queue_full",
+    "over_budget",
+    "too_many_connections",
+    "too_many_streams",
+    "not_ready",
+}  # answered with Retry-After
 
 
 class ServeError(Exception):
@@ -83,6 +91,10 @@ class ServeError(Exception):
     def trailers(self) -> tuple[tuple[str, str], ...]:
         """gRPC trailing metadata: the reason, and the field when there is one."""
         return (("pepnet-reason", self.reason),) + ((("pepnet-field", self.field),) if self.field else ())
+
+
+class PortError(OSError):
+    """A door cannot listen: its port is taken, or the address is not this host's."""
 
 
 def invalid(field: str, rule: str) -> ServeError:

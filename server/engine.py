@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import asyncio
 import enum
+import functools
 import json
 import logging
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Awaitable, Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from typing import ParamSpec, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -20,6 +24,9 @@ from pepnet.server.settings import ServerSettings
 from pepnet.server.validation import Limits, Window
 
 log = logging.getLogger("pepnet.server")
+P = ParamSpec("P")
+T = TypeVar("T")
+OFFLOAD_BYTES = 256 * 1024  # bodies from this size are parsed in the parse thread, not on the loop
 
 
 class State(enum.Enum):
@@ -27,6 +34,36 @@ class State(enum.Enum):
     READY = "ready"
     DRAINING = "draining"  # SIGTERM received: readiness false, in-flight work finishing
     STOPPED = "stopped"
+
+
+class Budget:
+    """The server-wide memory budget: bytes of requests read and not yet answered (REST bodies,
+    gRPC messages, stream windows until their answer is written), at most `limit`."""
+
+    def __init__(self, limit: int, metrics: Metrics):
+        self.limit, self.used, self._gauge = limit, 0, metrics.budget_used
+
+    def take(self, size: int) -> None:
+        if self.used + size > self.limit:
+            raise ServeError(
+                "over_budget",
+                f"server: {self.used} of the {self.limit} bytes for requests in flight are taken, "
+                f"{size} more do not fit; retry later",
+            )
+        self.used += size
+        self._gauge.set(self.used)
+
+    def give(self, size: int) -> None:
+        self.used -= size
+        self._gauge.set(self.used)
+
+    @contextmanager
+    def holding(self, size: int) -> Iterator[None]:
+        self.take(size)
+        try:
+            yield
+        finally:
+            self.give(size)
 
 
 class Engine:
@@ -50,6 +87,9 @@ class Engine:
         )
         self.metrics = Metrics()
         self.core = Core(settings, self.metrics)
+        self.budget = Budget(settings.memory_budget_bytes, self.metrics)
+        # one thread: big bodies are parsed one at a time, and the loop waits for the GIL behind one
+        self._parser = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pepnet-parse")
         self.state = State.LOADING
         self.watchers: list[Callable[[State], Awaitable[None]]] = []  # e.g. the gRPC health service
         self.stopping = asyncio.Event()  # set when the doors stop taking new work; open streams end
@@ -81,7 +121,16 @@ class Engine:
         """After the doors have closed: answer what is still queued, stop the batcher."""
         if self.batcher is not None:
             await self.batcher.close()
+        self._parser.shutdown(wait=False)
         await self.set_state(State.STOPPED)
+
+    async def decode(self, size: int, parse: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
+        """Parse and validate a body of `size` bytes; a big one in the parse thread, so that the loop
+        (health checks, every other client) is not blocked while an 8 MiB JSON is read."""
+        if size < OFFLOAD_BYTES:
+            return parse(*args, **kwargs)
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._parser, functools.partial(parse, *args, **kwargs))
 
     def deadline(self, timeout_s: float | None) -> float:
         """When a request must be answered (loop time); request_timeout_s is the default and the longest."""

@@ -14,6 +14,7 @@ import asyncio
 import logging
 from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import grpc
@@ -23,11 +24,11 @@ from grpc_reflection.v1alpha import reflection
 
 from pepnet.server import wire
 from pepnet.server.batcher import Result
-from pepnet.server.core import Call, ServeError, unauthenticated
+from pepnet.server.core import Call, PortError, ServeError, unauthenticated
 from pepnet.server.engine import Engine, State, wait_all
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 from pepnet.server.proto_gen import pose_service_pb2_grpc as pb_grpc
-from pepnet.server.validation import Window, require_model
+from pepnet.server.validation import require_model
 
 log = logging.getLogger("pepnet.server")
 Reply = TypeVar("Reply")
@@ -42,6 +43,7 @@ HEALTH_METHODS = {
 class PoseServicer(pb_grpc.PoseServiceServicer):
     def __init__(self, engine: Engine):
         self.engine = engine
+        self.streams = 0  # StreamPoses calls open
 
     async def _start(self, method: str, context: grpc.aio.ServicerContext) -> Call:
         metadata = dict(context.invocation_metadata() or ())
@@ -73,9 +75,10 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
         async def work(call: Call) -> pb.PredictResponse:
             if isinstance(request, Malformed):
                 raise ServeError("malformed", request.message, "message")
-            require_model(request.model, engine.settings.model_name)
-            windows = wire.windows_from_request(request, engine.limits)
-            results = await engine.predict(windows, engine.deadline(context.time_remaining()))
+            with engine.budget.holding(request.ByteSize()):
+                require_model(request.model, engine.settings.model_name)
+                windows = wire.windows_from_request(request, engine.limits)
+                results = await engine.predict(windows, engine.deadline(context.time_remaining()))
             call.windows = len(windows)
             return wire.predict_response(windows, results, engine.settings.model_name)
 
@@ -93,8 +96,17 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
         self, request_iterator: AsyncIterator[pb.StreamPosesRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.StreamPosesResponse]:
         call = await self._start("StreamPoses", context)
+        s, m = self.engine.settings, self.engine.metrics
+        if self.streams >= s.grpc_max_streams:
+            err = call.fail(
+                ServeError(
+                    "too_many_streams", f"server: all {s.grpc_max_streams} streams are open; retry later"
+                )
+            )
+            call.finish(err.grpc_status.name)
+            await context.abort(err.grpc_status, err.message, err.trailers())
+        self.streams += 1
         stream = _Stream(self.engine, call, request_iterator, context)
-        m = self.engine.metrics
         m.open_streams.inc()
         failed: ServeError | None = None
         status = "OK"
@@ -115,11 +127,26 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
             failed = call.fail(exc)
             status = failed.grpc_status.name
         finally:
+            self.streams -= 1
             m.open_streams.dec()
             await stream.close()
             call.finish(status, windows_read=stream.read)
         if failed is not None:
             await context.abort(failed.grpc_status, failed.message, failed.trailers())
+
+
+@dataclass
+class _Read:
+    """A window a stream has read: what its answer needs (not its events: they are sampled to N and
+    dropped at once, so a client that does not read its poses pins little memory), and its size in
+    the memory budget until the answer is written."""
+
+    seq: int
+    size: int
+    timestamp_us: int = 0
+    future: asyncio.Future[Result] | None = None
+    deadline: float = 0.0
+    error: ServeError | None = None
 
 
 class _Stream:
@@ -135,8 +162,7 @@ class _Stream:
         self.engine, self.call, self.context = engine, call, context
         self.requests = requests.__aiter__()
         self.slots = asyncio.Semaphore(engine.settings.stream_max_in_flight)
-        # per window read: (window, its future, its deadline), or (seq, the error that refused it)
-        self.pending: deque[tuple[Window, asyncio.Future[Result], float] | tuple[int, ServeError]] = deque()
+        self.pending: deque[_Read] = deque()
         self.changed = asyncio.Event()
         self.reading = False  # the reader waits for the next window (none of it is ours yet)
         self.finished = False  # the client closed its side, or the reader stopped
@@ -161,28 +187,43 @@ class _Stream:
                     self.reading = False
                 # From here to the append nothing awaits: a window read is a window answered.
                 self.read += 1
-                w = request.window if not isinstance(request, Malformed) else pb.EventWindow()
-                try:
-                    if isinstance(request, Malformed):
-                        raise ServeError("malformed", request.message, "message")
-                    window = wire.window_from_message(w, engine.limits)
-                    deadline = engine.deadline(self.context.time_remaining())
-                    (future,) = engine.submit([window], deadline)
-                    self.pending.append((window, future, deadline))
-                except ServeError as err:
-                    self.pending.append((w.seq, err))
+                self.pending.append(self._take(request))
                 engine.metrics.stream_in_flight.inc()
                 self.changed.set()
         finally:
             self.finished = True
             self.changed.set()
 
+    def _take(self, request: pb.StreamPosesRequest | Malformed) -> _Read:
+        engine = self.engine
+        if isinstance(request, Malformed):
+            return _Read(0, 0, error=ServeError("malformed", request.message, "message"))
+        w = request.window
+        read = _Read(w.seq, 0)
+        try:
+            size = len(w.t) + len(w.x) + len(w.y) + len(w.p)
+            engine.budget.take(size)
+            read.size = size
+            window = wire.window_from_message(w, engine.limits)
+            read.timestamp_us, read.deadline = (
+                window.timestamp_us,
+                engine.deadline(self.context.time_remaining()),
+            )
+            (read.future,) = engine.submit([window], read.deadline)
+        except ServeError as err:
+            read.error = err
+        return read
+
     async def responses(self) -> AsyncIterator[pb.StreamPosesResponse]:
         stopping = asyncio.get_running_loop().create_task(self.engine.stopping.wait())
         try:
             while True:
                 if self.pending:
-                    yield await self._answer(self.pending.popleft())
+                    read = self.pending.popleft()
+                    try:
+                        yield await self._answer(read)
+                    finally:  # written (or the call is over): the window's memory is free again
+                        self._release(read)
                     continue
                 if self.finished:
                     error = self.reader.exception() if not self.reader.cancelled() else None
@@ -199,40 +240,38 @@ class _Stream:
         finally:
             stopping.cancel()
 
-    async def _answer(
-        self, item: tuple[Window, asyncio.Future[Result], float] | tuple[int, ServeError]
-    ) -> pb.StreamPosesResponse:
+    async def _answer(self, read: _Read) -> pb.StreamPosesResponse:
         """A pose, or the error that this one window got (the stream goes on)."""
-        try:
-            if len(item) == 2:
-                seq, err = item
-            else:
-                window, future, deadline = item
-                seq = window.seq
-                try:
-                    (result,) = await wait_all([future], deadline)
-                    self.call.windows += 1
-                    return pb.StreamPosesResponse(pose=wire.pose_message(window, result))
-                except ServeError as failed:
-                    err = failed
-            self.call.refused(err)
-            code = err.grpc_status.value[0]
-            return pb.StreamPosesResponse(
-                error=pb.WindowError(
-                    seq=seq, code=code, field=err.field or "", message=err.message, reason=err.reason
-                )
+        err = read.error
+        if read.future is not None:
+            try:
+                (result,) = await wait_all([read.future], read.deadline)
+                self.call.windows += 1
+                return pb.StreamPosesResponse(pose=wire.pose_message(read.seq, read.timestamp_us, result))
+            except ServeError as failed:
+                err = failed
+        assert err is not None
+        self.call.refused(err)
+        code = err.grpc_status.value[0]
+        return pb.StreamPosesResponse(
+            error=pb.WindowError(
+                seq=read.seq, code=code, field=err.field or "", message=err.message, reason=err.reason
             )
-        finally:
-            self.engine.metrics.stream_in_flight.dec()
-            self.slots.release()
+        )
+
+    def _release(self, read: _Read) -> None:
+        self.engine.budget.give(read.size)
+        self.engine.metrics.stream_in_flight.dec()
+        self.slots.release()
 
     async def close(self) -> None:
         self.reader.cancel()
         await asyncio.gather(self.reader, return_exceptions=True)
-        for item in self.pending:  # only when the call was cancelled: nobody left to answer
-            if len(item) == 3:
-                item[1].cancel()
-            self.engine.metrics.stream_in_flight.dec()
+        for read in self.pending:  # only when the call was cancelled: nobody left to answer
+            if read.future is not None:
+                read.future.cancel()
+            self._release(read)
+        self.pending.clear()
 
 
 class Malformed:
@@ -325,6 +364,8 @@ def grpc_options(engine: Engine) -> list[tuple[str, Any]]:
         ("grpc.http2.min_ping_interval_without_data_ms", int(s.grpc_min_client_ping_interval_s * 1000)),
         ("grpc.http2.max_pings_without_data", 0),
         ("grpc.so_reuseport", 0),  # a second server on the same port fails instead of sharing it
+        ("grpc.max_allowed_incoming_connections", s.grpc_max_connections),
+        ("grpc.server_handshake_timeout_ms", int(s.header_timeout_s * 1000)),  # silent connections go
     ]
     if s.grpc_max_connection_idle_s is not None:
         options.append(("grpc.max_connection_idle_ms", int(s.grpc_max_connection_idle_s * 1000)))
@@ -361,12 +402,17 @@ async def create_grpc_server(engine: Engine) -> tuple[grpc.aio.Server, int]:
         [SERVICE, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME], server
     )
     address = f"{s.host}:{s.grpc_port}"
-    if s.tls:
-        assert s.tls_cert is not None and s.tls_key is not None
-        credentials = grpc.ssl_server_credentials([(s.tls_key.read_bytes(), s.tls_cert.read_bytes())])
-        port = server.add_secure_port(address, credentials)
-    else:
-        port = server.add_insecure_port(address)
+    try:
+        if s.tls:
+            assert s.tls_cert is not None and s.tls_key is not None
+            credentials = grpc.ssl_server_credentials([(s.tls_key.read_bytes(), s.tls_cert.read_bytes())])
+            port = server.add_secure_port(address, credentials)
+        else:
+            port = server.add_insecure_port(address)
+    except RuntimeError:  # grpc's "Failed to bind"
+        port = 0
     if port == 0:
-        raise OSError(f"grpc: cannot listen on {address}")
+        raise PortError(
+            f"grpc: cannot listen on {address} (the port is in use, or the address is not this host's)"
+        )
     return server, port

@@ -1,9 +1,12 @@
-"""Small HTTP helpers shared by the REST routes: size-limited bodies and fast JSON."""
+"""Small HTTP helpers shared by the REST routes: size- and time-limited bodies, fast JSON."""
 
 from __future__ import annotations
 
+import asyncio
 import json
-from typing import Any
+from collections.abc import AsyncIterator, Awaitable
+from contextlib import asynccontextmanager
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import orjson
 from fastapi import Request
@@ -11,23 +14,92 @@ from fastapi.responses import Response
 
 from pepnet.server.core import ServeError
 
+if TYPE_CHECKING:
+    from pepnet.server.engine import Budget
+
+T = TypeVar("T")
+
 
 def json_response(content: Any, status: int = 200, headers: dict[str, str] | None = None) -> Response:
     return Response(orjson.dumps(content), status, headers, media_type="application/json")
 
 
-async def read_body(request: Request, limit: int) -> bytes:
-    """The body, refused as soon as it is known to exceed the limit (Content-Length or streamed)."""
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
-        raise ServeError("too_large", f"body: {declared} bytes is over the limit of {limit} bytes", "body")
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise ServeError("too_large", f"body: over the limit of {limit} bytes", "body")
-        chunks.append(chunk)
-    return b"".join(chunks)
+class BodyReader:
+    """Reads REST bodies within the size limit (Content-Length, or counted while streaming) and the
+    time limit; `stop()` (the drain) ends the reads still in progress with 503, so that a body that
+    trickles in neither holds the drain nor gets a bare 500 when the grace period ends."""
+
+    def __init__(self, budget: Budget, limit: int, timeout_s: float):
+        self.budget, self.limit, self.timeout_s = budget, limit, timeout_s
+        self.stopped = False
+        self._reading: set[asyncio.Timeout] = set()
+
+    @asynccontextmanager
+    async def read(self, request: Request) -> AsyncIterator[bytes]:
+        """The body, its bytes held in the memory budget until the block ends (the answer is ready)."""
+        declared, limit = request.headers.get("content-length"), self.limit
+        if declared is not None and declared.isdigit() and int(declared) > limit:
+            raise ServeError(
+                "too_large", f"body: {declared} bytes is over the limit of {limit} bytes", "body"
+            )
+        if self.stopped:
+            raise _shutting_down()
+        chunks: list[bytes] = []
+        size = 0
+        try:
+            async with asyncio.timeout(self.timeout_s) as timer:
+                self._reading.add(timer)
+                try:
+                    async for chunk in request.stream():
+                        if size + len(chunk) > limit:
+                            raise ServeError("too_large", f"body: over the limit of {limit} bytes", "body")
+                        self.budget.take(len(chunk))
+                        size += len(chunk)
+                        chunks.append(chunk)
+                finally:
+                    self._reading.discard(timer)
+        except BaseException as err:
+            self.budget.give(size)
+            if not isinstance(err, TimeoutError):
+                raise
+            if self.stopped:
+                raise _shutting_down() from None
+            raise ServeError("timeout", f"body: not received within {self.timeout_s:g} s", "body") from None
+        body = b"".join(chunks)
+        try:
+            yield body
+        finally:
+            self.budget.give(len(body))
+
+    def stop(self) -> None:
+        self.stopped = True
+        now = asyncio.get_running_loop().time()
+        for timer in self._reading:
+            timer.reschedule(now)
+
+
+async def unless_disconnected(request: Request, work: Awaitable[T]) -> T:
+    """The work's result; when the client hangs up first, the work is cancelled, so that its windows
+    are dropped before they cost compute."""
+    task = asyncio.ensure_future(work)
+    gone = asyncio.ensure_future(_disconnected(request))
+    try:
+        await asyncio.wait([task, gone], return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        gone.cancel()
+    if not task.done():
+        task.cancel()
+        raise ServeError("cancelled", "client: disconnected before the answer was ready")
+    return task.result()
+
+
+async def _disconnected(request: Request) -> None:
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
+
+
+def _shutting_down() -> ServeError:
+    return ServeError("not_ready", "server: shutting down while the body was arriving; send it elsewhere")
 
 
 def parse_json(body: bytes) -> Any:
@@ -35,7 +107,15 @@ def parse_json(body: bytes) -> Any:
         return orjson.loads(body)
     except orjson.JSONDecodeError:
         pass
-    try:  # the standard parser also reads NaN and Infinity, so that validation can name the field
+    # The standard parser also reads NaN and Infinity, so that validation can name the field.
+    # RecursionError: nesting deeper than Python's stack; ValueError: an integer of more than
+    # 4300 digits, bad UTF-8, or no JSON at all.
+    try:
         return json.loads(body)
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ServeError("malformed", f"body: malformed JSON ({err})", "body") from None
+    except (ValueError, RecursionError) as err:
+        raise ServeError("malformed", f"body: malformed JSON ({_short(err)})", "body") from None
+
+
+def _short(err: Exception) -> str:
+    text = str(err) or type(err).__name__
+    return text if len(text) <= 120 else text[:120] + "..."

@@ -41,13 +41,32 @@ class JsonFormatter(logging.Formatter):
         return orjson.dumps(line, default=str).decode()
 
 
+class OncePer(logging.Filter):
+    """At most one record per message text every `seconds` (asyncio repeats the same error, e.g.
+    `socket.accept() out of system resource`, as fast as the loop turns)."""
+
+    def __init__(self, seconds: float):
+        super().__init__()
+        self.seconds = seconds
+        self._last: dict[str, float] = {}
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        key, now = str(record.msg), time.monotonic()
+        if now - self._last.get(key, -self.seconds) < self.seconds:
+            return False
+        self._last[key] = now
+        return True
+
+
 def configure(level: str) -> None:
-    """JSON lines for our logger and for uvicorn's and grpc's."""
+    """JSON lines for our logger and for uvicorn's, grpc's and asyncio's (grpc core's own C++ prints
+    are switched off by `pepnet serve`, GRPC_VERBOSITY=NONE, before grpc loads)."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter())
-    for name in ("pepnet", "uvicorn", "uvicorn.error", "grpc"):
+    for name in ("pepnet", "uvicorn", "uvicorn.error", "grpc", "asyncio"):
         logger = logging.getLogger(name)
         logger.handlers = [handler]
         logger.propagate = False
         logger.setLevel(level.upper())
+    logging.getLogger("asyncio").addFilter(OncePer(10.0))
     logging.getLogger("uvicorn.access").disabled = True  # our access log carries the request id

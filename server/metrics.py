@@ -66,6 +66,9 @@ class Metrics:
         self.stream_in_flight = Gauge(
             "pepnet_stream_windows_in_flight", "Stream windows read and not yet answered", registry=r
         )
+        self.budget_used = Gauge(
+            "pepnet_memory_budget_used_bytes", "Bytes of requests read and not yet answered", registry=r
+        )
         self.ready = Gauge(
             "pepnet_ready", "1 when the model is loaded and warm and the server not draining", registry=r
         )

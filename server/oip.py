@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pepnet import __version__
 from pepnet.server.core import ServeError, invalid
 from pepnet.server.engine import Engine, State, wait_all
-from pepnet.server.httputil import json_response, read_body
+from pepnet.server.httputil import BodyReader, json_response, unless_disconnected
 from pepnet.server.model import INPUT, OUTPUTS
 from pepnet.server.validation import Limits, check_count, check_points, require_model
 
@@ -137,7 +137,7 @@ def infer_response(request: InferRequest, name: str, outputs: dict[str, np.ndarr
     )
 
 
-def oip_router(engine: Engine) -> APIRouter:
+def oip_router(engine: Engine, bodies: BodyReader) -> APIRouter:
     router = APIRouter(prefix="/v2", tags=["Open Inference Protocol v2"])
     settings = engine.settings
     name = settings.model_name
@@ -182,11 +182,13 @@ def oip_router(engine: Engine) -> APIRouter:
     @router.post("/models/{model}/infer", summary="Inference on `events` FP32 [B, N, 3]")
     async def infer(model: str, request: Request) -> Response:
         require_model(model, name)
-        body = await read_body(request, settings.max_body_bytes)
-        parsed, events = parse_infer(body, request.headers.get(BINARY_HEADER), engine.limits)
-        deadline = engine.deadline(None)
-        results = await wait_all(engine.submit_points(list(events), deadline), deadline)
-        engine.metrics.windows.labels("rest", "/v2/models/{model}/infer").inc(len(results))
+        async with bodies.read(request) as body:
+            header = request.headers.get(BINARY_HEADER)
+            parsed, events = await engine.decode(len(body), parse_infer, body, header, engine.limits)
+            deadline = engine.deadline(None)
+            waiting = wait_all(engine.submit_points(list(events), deadline), deadline)
+            results = await unless_disconnected(request, waiting)
+        request.state.call.windows = len(results)
         outputs = {
             "translation": np.stack([r.translation for r in results]),
             "quaternion": np.stack([r.quaternion for r in results]),

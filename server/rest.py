@@ -16,9 +16,16 @@ from pepnet import __version__
 from pepnet.server import wire
 from pepnet.server.core import RETRY, Call, ServeError, invalid, unauthenticated
 from pepnet.server.engine import Engine
-from pepnet.server.httputil import json_response, parse_json, read_body
+from pepnet.server.httputil import BodyReader, json_response, parse_json, unless_disconnected
 from pepnet.server.oip import oip_router
-from pepnet.server.validation import PoseRequestJSON, WindowJSON, require_model, windows_from_json
+from pepnet.server.validation import (
+    Limits,
+    PoseRequestJSON,
+    Window,
+    WindowJSON,
+    require_model,
+    windows_from_json,
+)
 
 PROTOBUF = "application/x-protobuf"
 PROTOBUF_TYPES = {PROTOBUF, "application/protobuf", "application/vnd.google.protobuf"}
@@ -56,6 +63,17 @@ def timeout_header(request: Request) -> float | None:
     return ms / 1000
 
 
+def decode_poses(media: str, body: bytes, limits: Limits, model_name: str) -> list[Window]:
+    """A /v1/poses body (JSON or protobuf) to valid windows (runs in the parse thread when big)."""
+    if media in PROTOBUF_TYPES:
+        message = wire.parse_request(body)
+        require_model(message.model, model_name)
+        return wire.windows_from_request(message, limits)
+    windows, model = windows_from_json(parse_json(body), limits)
+    require_model(model, model_name)
+    return windows
+
+
 def create_app(engine: Engine) -> Gate:
     """The REST app of one engine behind its gate (no global state: tests run several)."""
     settings = engine.settings
@@ -65,6 +83,7 @@ def create_app(engine: Engine) -> Gate:
         description="Event windows in, 6-DOF camera poses out (PEPNet on onnxruntime). See docs/SERVER.md.",
     )
     app.state.engine = engine
+    bodies = BodyReader(engine.budget, settings.max_body_bytes, settings.http_body_timeout_s)
 
     @app.exception_handler(ServeError)
     @app.exception_handler(Exception)
@@ -103,21 +122,17 @@ def create_app(engine: Engine) -> Gate:
     async def poses(request: Request) -> Response:
         timeout = timeout_header(request)
         media = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
-        body = await read_body(request, settings.max_body_bytes)
-        if media in PROTOBUF_TYPES:
-            message = wire.parse_request(body)
-            require_model(message.model, settings.model_name)
-            windows = wire.windows_from_request(message, engine.limits)
-        elif media == "application/json" or media.endswith("+json"):
-            windows, model = windows_from_json(parse_json(body), engine.limits)
-            require_model(model, settings.model_name)
-        else:
+        if media not in PROTOBUF_TYPES and media != "application/json" and not media.endswith("+json"):
             raise ServeError(
                 "unsupported_media_type",
                 f"Content-Type: must be application/json or {PROTOBUF}, got {media!r}",
             )
-        results = await engine.predict(windows, engine.deadline(timeout))
-        engine.metrics.windows.labels("rest", "/v1/poses").inc(len(windows))
+        async with bodies.read(request) as body:
+            windows = await engine.decode(
+                len(body), decode_poses, media, body, engine.limits, settings.model_name
+            )
+            results = await unless_disconnected(request, engine.predict(windows, engine.deadline(timeout)))
+        request.state.call.windows = len(windows)
         accept = request.headers.get("accept", "")
         if PROTOBUF in accept or (media in PROTOBUF_TYPES and "json" not in accept):
             reply = wire.predict_response(windows, results, settings.model_name)
@@ -133,9 +148,9 @@ def create_app(engine: Engine) -> Gate:
     async def metrics() -> Response:
         return Response(engine.metrics.render(), media_type="text/plain; version=0.0.4")
 
-    app.include_router(oip_router(engine))
+    app.include_router(oip_router(engine, bodies))
     add_schemas(app, WindowJSON, PoseRequestJSON)
-    return Gate(app, engine)
+    return Gate(app, engine, bodies)
 
 
 def add_schemas(app: FastAPI, *models: type[BaseModel]) -> None:
@@ -168,8 +183,8 @@ class Gate:
     """Pure ASGI (no per-request task) in front of every route: the core's call for each request
     (request id, bearer token, metrics, access line) and a JSON answer for any error."""
 
-    def __init__(self, app: FastAPI, engine: Engine):
-        self.app, self.core = app, engine.core
+    def __init__(self, app: FastAPI, engine: Engine, bodies: BodyReader):
+        self.app, self.core, self.bodies = app, engine.core, bodies
         s = engine.settings
         self.open_paths = DOC_PATHS | (HEALTH_PATHS if s.auth_open_health else set())
         self.open_paths |= {"/metrics"} if s.auth_open_metrics else set()

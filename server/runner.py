@@ -14,21 +14,24 @@ import contextlib
 import logging
 import os
 import signal
-import sys
+import socket
 from collections.abc import Iterator
 
 import grpc
 import uvicorn
 
 from pepnet.server import logs
-from pepnet.server.core import ServeError
+from pepnet.server.connections import limited_protocol
+from pepnet.server.core import PortError, ServeError
 from pepnet.server.engine import Engine, State
 from pepnet.server.grpc_door import create_grpc_server
 from pepnet.server.model import ModelError
-from pepnet.server.rest import create_app
+from pepnet.server.rest import Gate, create_app
 from pepnet.server.settings import ServerSettings
 
 log = logging.getLogger("pepnet.server")
+EXIT_CONFIG = 2  # the model file or a setting is unusable
+EXIT_PORT = 3  # a door cannot listen (the port is taken)
 
 
 class _Uvicorn(uvicorn.Server):
@@ -47,20 +50,25 @@ class PoseServer:
         self._grpc: grpc.aio.Server | None = None
         self._http: _Uvicorn | None = None
         self._http_task: asyncio.Task[None] | None = None
+        self._app: Gate | None = None
 
     async def start(self) -> None:
         s = self.settings
+        check_free(s.host, s.http_port)
         self._grpc, self.grpc_port = await create_grpc_server(self.engine)
         await self._grpc.start()
+        self._app = create_app(self.engine)
         config = uvicorn.Config(
-            create_app(self.engine),
+            self._app,
             host=s.host,
             port=s.http_port,
+            http=limited_protocol(self.engine.metrics, s.http_max_connections, s.header_timeout_s),
             lifespan="off",
             log_config=None,
             access_log=False,
             server_header=False,
-            timeout_graceful_shutdown=int(s.grace_period_s),
+            timeout_keep_alive=s.http_keepalive_timeout_s,  # type: ignore[arg-type]  # float works
+            timeout_graceful_shutdown=s.grace_period_s,  # type: ignore[arg-type]  # so does this one
             ssl_certfile=s.tls_cert,
             ssl_keyfile=s.tls_key,
         )
@@ -69,9 +77,8 @@ class PoseServer:
         # here it would not, and Nagle + delayed ACKs add 40 ms to each keep-alive request)
         self._http_task = asyncio.create_task(self._http.serve())
         while not self._http.started:
-            if self._http_task.done():
-                self._http_task.result()  # raises what stopped it (uvicorn exits when it cannot bind)
-                raise OSError(f"http: cannot listen on {s.host}:{s.http_port}")
+            if self._http_task.done():  # uvicorn logs why and exits when it cannot bind
+                raise PortError(f"http: cannot listen on {s.host}:{s.http_port}")
             await asyncio.sleep(0.01)
         self.http_port = self._http.servers[0].sockets[0].getsockname()[1]
         log.info(
@@ -92,6 +99,8 @@ class PoseServer:
         )
         await asyncio.sleep(s.shutdown_delay_s)
         engine.stopping.set()
+        if self._app is not None:
+            self._app.bodies.stop()
         if self._http is not None:
             self._http.should_exit = True
         waits = [t for t in (self._http_task,) if t is not None]
@@ -138,8 +147,27 @@ def serve(settings: ServerSettings) -> int:
 
     try:
         asyncio.run(main())
+    except PortError as err:
+        log.error("cannot serve", extra={"error": str(err)})
+        return EXIT_PORT
     except (ModelError, ServeError, OSError) as err:
         log.error("cannot serve", extra={"error": str(err)})
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_CONFIG
     return 0
+
+
+def check_free(host: str, port: int) -> None:
+    """Fail with one clear message when the REST port is taken (uvicorn would log a traceback)."""
+    if port == 0:
+        return
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as err:
+        raise PortError(f"http: cannot listen on {host}:{port} ({err.strerror})") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            probe.bind(address)
+        except OSError as err:
+            raise PortError(f"http: cannot listen on {host}:{port} ({err.strerror})") from None

@@ -25,8 +25,30 @@ class ServerSettings(BaseSettings):
 
     # The two front doors (port 0: the system picks a free port, logged at start)
     host: str = Field("127.0.0.1", description="address both doors listen on; 0.0.0.0 in a container")
-    http_port: int = Field(8000, ge=0, le=65535)
-    grpc_port: int = Field(50051, ge=0, le=65535)
+    http_port: int = Field(8000, ge=0, le=65535, description="REST port, 0 for any free one")
+    grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port, 0 for any free one")
+
+    # Connections (each door has its own cap; keep both below the process's file limit, ulimit -n)
+    http_max_connections: int = Field(
+        512, ge=1, description="open REST connections; more are answered 503 and closed"
+    )
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        description="time a client has to send a REST request's headers or finish gRPC's handshake",
+    )
+    http_body_timeout_s: float = Field(30.0, gt=0, description="time a REST client has to send a body")
+    http_keepalive_timeout_s: float = Field(5.0, gt=0, description="idle REST keep-alive connections close")
+    grpc_max_connections: int = Field(512, ge=1, description="open gRPC connections; more are refused")
+    grpc_max_streams: int = Field(
+        128, ge=1, description="open StreamPoses calls, server-wide; more are refused (RESOURCE_EXHAUSTED)"
+    )
+    memory_budget_bytes: int = Field(
+        256 * MIB,
+        ge=MIB,
+        description="bytes of windows read and not yet answered (queued, computing, or an answer a "
+        "stream has not sent), server-wide; beyond it windows are refused (over_budget)",
+    )
 
     # The dynamic batcher and onnxruntime
     max_batch: int = Field(32, ge=1, description="most windows in one model call")
@@ -47,7 +69,7 @@ class ServerSettings(BaseSettings):
     stream_max_in_flight: int = Field(
         32, ge=1, description="unanswered windows per stream before reading stops"
     )
-    grpc_max_concurrent_streams: int = Field(256, ge=1, description="HTTP/2 streams per connection")
+    grpc_max_concurrent_streams: int = Field(16, ge=1, description="HTTP/2 streams per connection")
     grpc_keepalive_time_s: float = Field(30.0, gt=0, description="server pings an idle connection this often")
     grpc_keepalive_timeout_s: float = Field(10.0, gt=0, description="and closes it when no ack comes in time")
     grpc_min_client_ping_interval_s: float = Field(10.0, gt=0, description="fastest client keepalive allowed")
@@ -70,7 +92,9 @@ class ServerSettings(BaseSettings):
     tls_key: Path | None = Field(None, description="PEM private key of tls_cert")
 
     # Logs
-    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    log_level: Literal["debug", "info", "warning", "error"] = Field(
+        "info", description="debug, info, warning or error"
+    )
     access_log: bool = Field(True, description="one JSON line per request")
 
     @model_validator(mode="after")

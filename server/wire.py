@@ -50,11 +50,11 @@ def parse_request(body: bytes) -> pb.PredictRequest:
     return request
 
 
-def pose_message(window: Window, r: Result) -> pb.Pose:
+def pose_message(seq: int, timestamp_us: int, r: Result) -> pb.Pose:
     t, q, e = r.translation.tolist(), r.quaternion.tolist(), r.euler.tolist()
     return pb.Pose(
-        seq=window.seq,
-        timestamp_us=window.timestamp_us,
+        seq=seq,
+        timestamp_us=timestamp_us,
         translation=pb.Vector3(x=t[0], y=t[1], z=t[2]),
         quaternion=pb.Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]),
         euler=pb.Vector3(x=e[0], y=e[1], z=e[2]),
@@ -67,7 +67,8 @@ def pose_message(window: Window, r: Result) -> pb.Pose:
 def predict_response(windows: list[Window], results: list[Result], model: str) -> pb.PredictResponse:
     """The PredictResponse of answered windows (gRPC Predict and the binary REST answer)."""
     return pb.PredictResponse(
-        poses=[pose_message(w, r) for w, r in zip(windows, results, strict=True)], model=model
+        poses=[pose_message(w.seq, w.timestamp_us, r) for w, r in zip(windows, results, strict=True)],
+        model=model,
     )
 
 
