@@ -7,9 +7,12 @@ as JSON). This module is the one definition of those keys.
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
+from typing import Any
 
+from google.protobuf.message import Message
 from pydantic import BaseModel, ConfigDict, Field
 
 PREFIX = "pepnet."
@@ -52,15 +55,47 @@ def read_metadata(path: str | Path) -> ModelMetadata:
 
 
 def parse_metadata(data: bytes, path: str | Path) -> ModelMetadata:
-    """The metadata of a model file already read into memory (`path` only names it in errors)."""
-    import onnx
+    """The metadata of a model file already read into memory (`path` only names it in errors).
 
+    Only the fields it needs are parsed (`_model_header`), with the protobuf runtime the server has
+    anyway: the server needs no `onnx` package at run time."""
+    from google.protobuf.message import DecodeError
+
+    header: Any = _model_header()()  # a dynamic message: its fields are not known to mypy
     try:
-        model = onnx.load_model_from_string(data)
-    except Exception as err:
+        header.ParseFromString(data)
+        if not header.ir_version or not header.HasField("graph"):
+            raise DecodeError("no ir_version or graph")
+    except DecodeError as err:
         raise MetadataError(f"model: {path} is not a readable ONNX file ({err})") from None
-    props = {p.key: p.value for p in model.metadata_props}
+    props = {p.key: p.value for p in header.metadata_props}
     try:
         return ModelMetadata.from_props(props)
     except Exception as err:
         raise MetadataError(f"model: {path} carries no valid pepnet metadata ({err})") from None
+
+
+@functools.cache
+def _model_header() -> type[Message]:
+    """The message class of the fields of onnx.ModelProto read here (numbers from onnx.proto); the
+    parser skips the others, and `graph` stays bytes."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    f = descriptor_pb2.FieldDescriptorProto
+    proto = descriptor_pb2.FileDescriptorProto(name="pepnet_onnx_header.proto", package="pepnet_onnx_header")
+    entry = proto.message_type.add(name="StringStringEntryProto")
+    entry.field.add(name="key", number=1, type=f.TYPE_STRING, label=f.LABEL_OPTIONAL)
+    entry.field.add(name="value", number=2, type=f.TYPE_STRING, label=f.LABEL_OPTIONAL)
+    model = proto.message_type.add(name="ModelProto")
+    model.field.add(name="ir_version", number=1, type=f.TYPE_INT64, label=f.LABEL_OPTIONAL)
+    model.field.add(name="graph", number=7, type=f.TYPE_BYTES, label=f.LABEL_OPTIONAL)
+    model.field.add(
+        name="metadata_props",
+        number=14,
+        type=f.TYPE_MESSAGE,
+        label=f.LABEL_REPEATED,
+        type_name=".pepnet_onnx_header.StringStringEntryProto",
+    )
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(proto)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName("pepnet_onnx_header.ModelProto"))

@@ -380,9 +380,12 @@ def test_the_build_context_makes_a_wheel_with_the_server_and_the_bundled_model(i
 
 def test_the_server_image_installs_only_the_serve_extra():
     runs = instructions(DOCKERFILES["server"], "RUN")
-    installs = [r for r in runs if "pip install" in r]
+    installs = [r for r in runs if re.search(r"\bpip\b.*\binstall\b", r)]
     extras = {e for r in installs for e in re.findall(r"pepnet-\*\.whl\)\[([^\]]*)\]", r)}
     assert len(installs) == 1 and extras == {"serve"}, installs
+    # into a venv without pip or setuptools, checked with --image (no installers, no onnx)
+    assert "venv --without-pip /opt/venv" in installs[0] and "--python /opt/venv/bin/python" in installs[0]
+    assert any("/opt/pepnet/check_image.py --image" in r for r in runs)
     assert not [r for r in runs if re.search(r"torch|cuda|nvidia|\[train|\[dev", r)]
     assert any("/opt/pepnet/check_image.py" in r for r in runs)  # the build fails when torch got in
     (entrypoint,) = instructions(DOCKERFILES["server"], "ENTRYPOINT")
@@ -415,7 +418,9 @@ def closure(extra: str) -> set[str]:
 
 def test_the_serve_extras_dependency_closure_holds_no_torch():
     serve = closure("serve")
-    assert {"onnxruntime", "grpcio", "fastapi", "uvicorn", "uvloop", "pydantic-core"} <= serve
+    assert {"onnxruntime", "grpcio", "fastapi", "uvicorn", "httptools", "pydantic-core"} <= serve
+    # what the server does not import stays out of the image (docs/DEPLOY.md, Image size)
+    assert not serve & {"onnx", "uvloop", "watchfiles", "websockets"}
     assert not {n for n in serve if n in {"torch", "triton"} or n.startswith("nvidia-")}
     assert "torch" in closure("train")  # the same walk finds torch where it is
 
@@ -475,3 +480,46 @@ def test_a_fresh_venv_with_only_serve_has_no_torch_and_serves(image_wheel, tmp_p
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
+
+
+def test_the_server_reads_model_metadata_without_onnx():
+    """The image has no `onnx` package: the metadata comes from the file's protobuf fields."""
+    code = (
+        "import sys; sys.modules['onnx'] = None\n"  # `import onnx` now raises ImportError
+        "from pepnet import BUNDLED_MODEL\n"
+        "from pepnet.server.model import inspect\n"
+        "metadata, sha = inspect(BUNDLED_MODEL)\n"
+        "print(metadata.variant, metadata.num_points, sys.modules['onnx'] is not None)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["pepnet-tiny", "1024", "False"]
+
+
+def test_the_health_check_follows_the_port_however_it_was_set(tmp_path, monkeypatch):
+    """`docker run IMAGE --http-port N`: the flag reaches `pepnet serve` (PID 1, or a child of an
+    init), not the environment; the health check reads the server's command line."""
+    check = runpy.run_path(str(DOCKER / "healthcheck.py"))
+    proc = tmp_path / "proc"
+
+    def process(pid: str, *argv: str, children: str = "") -> None:
+        (proc / pid / "task" / pid).mkdir(parents=True)
+        (proc / pid / "cmdline").write_bytes("\0".join(argv).encode() + b"\0")
+        (proc / pid / "task" / pid / "children").write_text(children)
+
+    serve = ["/opt/venv/bin/python", "/opt/venv/bin/pepnet", "serve", "--host", "0.0.0.0"]
+    process("1", *serve, "--http-port", "9001")
+    assert check["http_port"](check["server_argv"](proc)) == "9001"
+    monkeypatch.setenv("PEPNET_HTTP_PORT", "9002")
+    assert check["http_port"](check["server_argv"](proc)) == "9001"  # flags win, as in the server
+    (proc / "1" / "cmdline").write_bytes(b"\0".join(s.encode() for s in [*serve, "--http-port=9003"]))
+    assert check["http_port"](check["server_argv"](proc)) == "9003"
+
+    init = tmp_path / "init"
+    proc = init
+    process("1", "/sbin/tini", "--", children="7 ")
+    process("7", *serve)
+    assert check["http_port"](check["server_argv"](proc)) == "9002"  # no flag: the environment
+    monkeypatch.delenv("PEPNET_HTTP_PORT")
+    assert check["http_port"](check["server_argv"](proc)) == check["DEFAULT_HTTP_PORT"]
+    assert check["server_argv"](tmp_path / "none") == []
