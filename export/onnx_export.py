@@ -10,7 +10,6 @@ Only default-domain operators at one opset; the file carries its metadata
 
 from __future__ import annotations
 
-import copy
 import io
 import subprocess
 import warnings
@@ -24,10 +23,11 @@ from torch import nn
 import pepnet
 from pepnet.export.atomic import ExportError, write_atomic
 from pepnet.export.metadata import ModelMetadata
+from pepnet.export.rewrites import export_copy
 from pepnet.export.sampling_graph import GraphBuilder, sampling_graph
 from pepnet.model.checkpoint import Checkpoint
 from pepnet.model.config import PEPNetConfig
-from pepnet.model.pepnet import LinearBN, PEPNet
+from pepnet.model.pepnet import PEPNet
 
 OPSET = 18
 INPUT = "events"
@@ -56,36 +56,6 @@ def euler_to_quaternion(euler: torch.Tensor) -> torch.Tensor:
     return q / q.norm(dim=-1, keepdim=True)
 
 
-def folded_linear(linear: nn.Linear, bn: nn.BatchNorm1d) -> nn.Linear:
-    """One Linear equal to bn(linear(x)) in eval mode: W' = s W, b' = s (b - mean) + beta, s = gamma / sd."""
-    assert bn.running_mean is not None and bn.running_var is not None  # eval-mode statistics
-    scale = bn.weight.double() / (bn.running_var.double() + bn.eps).sqrt()
-    out = nn.Linear(linear.in_features, linear.out_features)
-    with torch.no_grad():
-        out.weight.copy_(linear.weight.double() * scale[:, None])
-        out.bias.copy_((linear.bias.double() - bn.running_mean.double()) * scale + bn.bias.double())
-    return out
-
-
-def fold_batchnorm(model: PEPNet) -> PEPNet:
-    """A copy of the model (eval mode) with every BatchNorm folded into the Linear before it.
-
-    Fewer nodes and no reshapes around them in the exported graph (a Linear
-    works on any rank); the outputs agree with the original within float32
-    rounding. The model passed in is left as it is.
-    """
-    folded = copy.deepcopy(model).eval()
-    for module in list(folded.modules()):
-        for name, child in module.named_children():
-            if isinstance(child, LinearBN):
-                setattr(module, name, folded_linear(child.linear, child.bn))
-        if isinstance(module, nn.Sequential):  # the head: Linear, BatchNorm1d, ReLU, ...
-            for i in range(len(module) - 1):
-                if isinstance(module[i], nn.Linear) and isinstance(module[i + 1], nn.BatchNorm1d):
-                    module[i], module[i + 1] = folded_linear(module[i], module[i + 1]), nn.Identity()
-    return folded
-
-
 class PhysicalPose(nn.Module):
     """PEPNet on given indices, outputs in metres and radians: the part that PyTorch exports."""
 
@@ -110,7 +80,7 @@ def index_names(stages: int) -> list[str]:
 def _network_graph(ckpt: Checkpoint, model: PEPNet) -> onnx.ModelProto:
     """The network part, from PyTorch's exporter: inputs points and the indices, outputs the pose."""
     cfg = model.config
-    module = PhysicalPose(fold_batchnorm(model), ckpt.label_stats.mean, ckpt.label_stats.std)
+    module = PhysicalPose(export_copy(model), ckpt.label_stats.mean, ckpt.label_stats.std)
     points = torch.rand(2, cfg.num_points, 3)
     with torch.no_grad():
         samples = model.sample(points)
@@ -164,7 +134,22 @@ def build_model(ckpt: Checkpoint, *, debug_indices: bool = False) -> onnx.ModelP
     graph.name = f"pepnet-{cfg.name}"
     net.producer_name = "pepnet"
     net.producer_version = pepnet.__version__
-    return onnx.shape_inference.infer_shapes(net, check_type=True, strict_mode=True, data_prop=True)
+    inferred = onnx.shape_inference.infer_shapes(net, check_type=True, strict_mode=True, data_prop=True)
+    return without_inner_shapes(inferred)
+
+
+def without_inner_shapes(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Shape inference checks the graph and types its outputs; the intermediate shapes it adds are dropped
+    (and the subgraphs' inputs and outputs keep their type only), so that a runtime given a fixed batch
+    (tract) finds no symbolic "batch" or "unk__" dimension to contradict."""
+    del model.graph.value_info[:]
+    for node in model.graph.node:
+        for attr in node.attribute:
+            if attr.type == onnx.AttributeProto.GRAPH:
+                del attr.g.value_info[:]
+                for value in [*attr.g.input, *attr.g.output]:
+                    value.type.tensor_type.ClearField("shape")
+    return model
 
 
 def sampling_model(config: PEPNetConfig) -> onnx.ModelProto:
@@ -183,7 +168,7 @@ def sampling_model(config: PEPNetConfig) -> onnx.ModelProto:
         initializer=g.initializers,
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
-    return onnx.shape_inference.infer_shapes(model, check_type=True, strict_mode=True)
+    return without_inner_shapes(onnx.shape_inference.infer_shapes(model, check_type=True, strict_mode=True))
 
 
 def git_commit() -> str:

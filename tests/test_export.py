@@ -18,7 +18,6 @@ import pytest
 import torch
 from google.protobuf import text_format
 from onnx.reference import ReferenceEvaluator
-from onnx.reference.op_run import OpRun
 from scipy.spatial.transform import Rotation
 from support import load_ijrr_slice, with_duplicates
 from tritonclient.grpc import model_config_pb2
@@ -39,13 +38,13 @@ N = 1024
 SLICES = sorted(p.name for p in (Path(__file__).parent / "fixtures" / "ijrr").iterdir() if p.is_dir())
 STATS = LabelStats(mean=[0.5, -0.2, 1.1, 0.1, -0.3, 0.2], std=[0.3, 0.25, 0.4, 0.6, 0.5, 0.7])
 
-# Every operator the exported graph may use (all in the default ONNX domain).
+# Every operator the exported graph may use (all in the default ONNX domain). No GatherElements: onnx's
+# ReferenceEvaluator takes at most 64 entries along its axis, OpenVINO wants indices shaped like the data.
 ALLOWED_OPS = {
-    "Add", "ArgMax", "BatchNormalization", "Cast", "Concat", "Constant", "ConstantOfShape", "Cos", "Div",
-    "Equal", "Expand", "Gather", "GatherElements", "Gemm", "Greater", "Identity", "LSTM", "Less", "MatMul",
-    "Min", "Mul", "Neg", "Range", "ReduceL2", "ReduceMean", "ReduceSum", "Relu", "Reshape", "Shape", "Sin",
-    "Slice", "Softmax", "Split", "Sqrt", "Squeeze", "Sub", "TopK", "Transpose", "Unsqueeze", "Where",
-    "ReduceProd",
+    "Add", "ArgMax", "Cast", "Concat", "Constant", "ConstantOfShape", "Cos", "Div", "Equal", "Expand",
+    "Gather", "Gemm", "Greater", "Identity", "LSTM", "Less", "MatMul", "Min", "Mul", "Neg", "Range",
+    "ReduceL2", "ReduceMean", "ReduceProd", "ReduceSum", "Relu", "Reshape", "Scan", "Shape", "Sin", "Slice",
+    "Softmax", "Split", "Sqrt", "Squeeze", "Sub", "TopK", "Transpose", "Unsqueeze", "Where",
 }  # fmt: skip
 
 
@@ -210,19 +209,10 @@ def test_only_default_domain_operators_at_one_opset(tiny):
     assert [d.dim_value or d.dim_param for d in events.type.tensor_type.shape.dim] == ["batch", N, 3]
 
 
-class GatherElements(OpRun):
-    """The spec's GatherElements. onnx's own uses np.choose, which takes at most 64 entries on the axis."""
-
-    op_domain = ""
-
-    def _run(self, data, indices, axis=0):
-        return (np.take_along_axis(data, indices, axis=axis),)
-
-
 def test_reference_runtime_agrees_with_onnxruntime(tiny, windows):
-    """ONNX's pure-Python runtime runs the same file: nothing in it depends on onnxruntime."""
-    events = windows[[0, 45]]  # one real, one random window
-    ref = ReferenceEvaluator(str(tiny[1]), new_ops=[GatherElements]).run(None, {"events": events})
+    """ONNX's pure-Python runtime, unpatched, runs the same file: nothing in it depends on onnxruntime."""
+    events = windows[[0, 45, -1]]  # one real, one random, the window of one timestamp
+    ref = ReferenceEvaluator(str(tiny[1])).run(None, {"events": events})
     got = session(tiny[1]).run(None, {"events": events})
     for a, b in zip(ref, got, strict=True):
         if b.dtype == np.int64:

@@ -1,0 +1,90 @@
+"""The network as exported: a copy of the trained model rewritten into fewer, more portable operators.
+
+Each rewrite computes the same function as the PyTorch module it replaces, up
+to float32 rounding (the parity tests hold the outputs within 1e-4 of PyTorch);
+the model passed in and its parameter names stay as they are.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pepnet.model.pepnet import LinearBN, PEPNet, Stage
+from pepnet.model.sampling import gather_points
+
+
+def folded_linear(linear: nn.Linear, bn: nn.BatchNorm1d) -> nn.Linear:
+    """One Linear equal to bn(linear(x)) in eval mode: W' = s W, b' = s (b - mean) + beta, s = gamma / sd."""
+    assert bn.running_mean is not None and bn.running_var is not None  # eval-mode statistics
+    scale = bn.weight.double() / (bn.running_var.double() + bn.eps).sqrt()
+    out = nn.Linear(linear.in_features, linear.out_features)
+    with torch.no_grad():
+        out.weight.copy_(linear.weight.double() * scale[:, None])
+        out.bias.copy_((linear.bias.double() - bn.running_mean.double()) * scale + bn.bias.double())
+    return out
+
+
+def fold_batchnorm(model: PEPNet) -> PEPNet:
+    """A copy of the model (eval mode) with every BatchNorm folded into the Linear before it.
+
+    Fewer nodes and no reshapes around them in the exported graph (a Linear
+    works on any rank). The model passed in is left as it is.
+    """
+    folded = copy.deepcopy(model).eval()
+    for module in list(folded.modules()):
+        for name, child in module.named_children():
+            if isinstance(child, LinearBN):
+                setattr(module, name, folded_linear(child.linear, child.bn))
+        if isinstance(module, nn.Sequential):  # the head: Linear, BatchNorm1d, ReLU, ...
+            for i in range(len(module) - 1):
+                if isinstance(module[i], nn.Linear) and isinstance(module[i + 1], nn.BatchNorm1d):
+                    module[i], module[i + 1] = folded_linear(module[i], module[i + 1]), nn.Identity()
+    return folded
+
+
+class PortableStage(nn.Module):
+    """Stage.forward (GeometricAffine, transfer, blocks, pool) without a centroid broadcast into a Concat.
+
+    PyTorch's graph concatenates the standardised neighbours with the centroid
+    expanded over K and multiplies the result by the transfer weights; tract
+    cannot simplify a MatMul over a Concat of an Expand. Here the transfer is
+    two products, W_o offsets + W_c centre, the second once per centroid and
+    broadcast over K (K times fewer multiplications for that half); without a
+    transfer, the centroid rows are gathered K times, as the Expand did.
+    """
+
+    def __init__(self, stage: Stage):
+        super().__init__()
+        self.stage = stage
+
+    def forward(
+        self, feats: torch.Tensor, centre_idx: torch.Tensor, neighbours: torch.Tensor
+    ) -> torch.Tensor:
+        s, k = self.stage, neighbours.shape[-1]
+        grouped, centre = gather_points(feats, neighbours), gather_points(feats, centre_idx)
+        b = grouped.shape[0]
+        offsets = grouped - centre.unsqueeze(2)  # GeometricAffine.forward, up to its Concat
+        std = offsets.reshape(b, -1).std(dim=-1).reshape(b, 1, 1, 1)
+        offsets = torch.addcmul(s.affine.beta, offsets, s.affine.alpha / (std + 1e-5))
+        if s.transfer is not None:
+            assert isinstance(s.transfer, nn.Linear)  # folded
+            c = offsets.shape[-1]
+            w = s.transfer.weight
+            x = F.linear(offsets, w[:, :c], s.transfer.bias) + F.linear(centre, w[:, c:]).unsqueeze(2)
+            x = F.relu(x)
+        else:
+            x = torch.cat([offsets, gather_points(feats, centre_idx.unsqueeze(-1).expand(-1, -1, k))], dim=-1)
+        x = s.local(x)
+        x, _ = s.pool(x, dim=2)
+        return s.glob(x)
+
+
+def export_copy(model: PEPNet) -> PEPNet:
+    """The copy that is exported: BatchNorm folded, stages in their portable form."""
+    folded = fold_batchnorm(model)
+    folded.stages = nn.ModuleList(PortableStage(s) for s in folded.stages)  # type: ignore[arg-type]
+    return folded
