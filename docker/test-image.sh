@@ -28,10 +28,7 @@ done
 [ "$(id -u)" = 0 ] || { echo "test-image: needs root (buildah mount, unshare, chroot)" >&2; exit 2; }
 
 base=$(sed -n 's/^ARG PYTHON_IMAGE=//p' docker/server.Dockerfile)
-case "${base%%/*}" in
-  *.*|*:*|localhost) full=$base ;;                 # names its registry
-  *) case "$base" in */*) full=docker.io/$base ;; *) full=docker.io/library/$base ;; esac ;;
-esac
+full=$base  # buildah qualifies a short name as Docker Hub's (docker.io/library/...)
 
 # The CA bundle pip uses (global.cert or site.cert); the system's when none is configured.
 cert=$("$PY" -m pip config list 2> /dev/null | sed -n "s/^[a-z:]*\.cert='\(.*\)'$/\1/p" | head -n 1)

@@ -22,7 +22,7 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from pepnet.server import wire
+from pepnet.server import kserve, wire
 from pepnet.server.batcher import Result
 from pepnet.server.core import Call, PortError, ServeError, unauthenticated
 from pepnet.server.engine import Engine, State, wait_all
@@ -377,10 +377,10 @@ def grpc_options(engine: Engine) -> list[tuple[str, Any]]:
 async def create_grpc_server(engine: Engine) -> tuple[grpc.aio.Server, int]:
     """The server (not started; health NOT_SERVING until the engine is ready) and its bound port."""
     s = engine.settings
-    open_methods = HEALTH_METHODS if s.auth_open_health else set()
+    open_methods = HEALTH_METHODS | kserve.HEALTH_METHODS if s.auth_open_health else set()
     interceptors = [TokenInterceptor(engine, open_methods)] if s.auth_token else []
     server = grpc.aio.server(interceptors=interceptors, options=grpc_options(engine))
-    server.add_generic_rpc_handlers((pose_handlers(PoseServicer(engine)),))
+    server.add_generic_rpc_handlers((pose_handlers(PoseServicer(engine)), kserve.handlers(engine)))
 
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
@@ -398,9 +398,9 @@ async def create_grpc_server(engine: Engine) -> tuple[grpc.aio.Server, int]:
 
     await follow(engine.state)
     engine.watchers.append(follow)
-    reflection.enable_server_reflection(
-        [SERVICE, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME], server
-    )
+    names = [SERVICE, kserve.SERVICE, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name]
+    names.append(reflection.SERVICE_NAME)
+    reflection.enable_server_reflection(names, server, pool=kserve.reflection_pool(names))
     address = f"{s.host}:{s.grpc_port}"
     try:
         if s.tls:
