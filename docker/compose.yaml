@@ -9,9 +9,11 @@ services:
       context: ..
       dockerfile: docker/server.Dockerfile
     image: pepnet-server:0.1.0
+    # On loopback only unless PUBLISH_ADDRESS says otherwise (PUBLISH_ADDRESS=0.0.0.0 docker compose
+    # ... up): authentication is off until PEPNET_AUTH_TOKEN is set in pepnet.env.
     ports:
-      - "8000:8000"    # REST, /metrics, /v2/health/*
-      - "50051:50051"  # gRPC (HTTP/2)
+      - "${PUBLISH_ADDRESS:-127.0.0.1}:8000:8000"    # REST, /metrics, /v2/health/*
+      - "${PUBLISH_ADDRESS:-127.0.0.1}:50051:50051"  # gRPC (HTTP/2): pepnet.v1 and KServe v2
     environment:
       PEPNET_INTRA_OP_THREADS: "2"  # = the CPU limit below (0 would start one thread per host core)
       PEPNET_MAX_BATCH: "32"

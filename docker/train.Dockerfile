@@ -6,9 +6,12 @@
 #       train data/shapes_rotation --out runs/tiny --model pepnet-tiny
 #   docker run --rm --gpus all --shm-size 2g ... pepnet-train:0.1.0-cu126 train ... --device cuda
 #
-# TORCH names a PyTorch wheel index (https://download.pytorch.org/whl/<TORCH>): cpu, cu126, cu128, ...
-# The CUDA wheels bring the CUDA runtime as pip packages; the host needs only the NVIDIA driver and
-# the NVIDIA Container Toolkit. See docs/DEPLOY.md.
+# TORCH names the PyTorch variant (cpu, cu126, cu128, ...) and TORCH_INDEX_URL the wheel index torch
+# comes from, by default PyTorch's for that variant. Behind a mirror, point TORCH_INDEX_URL at its
+# copy of that index, or set it empty to take torch from pip's own index (PIP_INDEX_URL, also a
+# build argument, which the rest of the install uses too). The build checks that the torch it got
+# has CUDA exactly when TORCH is not cpu. The CUDA wheels bring the CUDA runtime as pip packages;
+# the host needs only the NVIDIA driver and the NVIDIA Container Toolkit. See docs/DEPLOY.md.
 
 ARG PYTHON_IMAGE=python:3.11.14-slim-bookworm
 
@@ -22,9 +25,13 @@ COPY export/ export/
 COPY server/ server/
 RUN pip wheel --no-deps --wheel-dir /wheels .
 ARG TORCH=cpu
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/${TORCH}
+# A mirror for everything pip installs (empty: pip's default); ARGs reach RUN as environment.
+ARG PIP_INDEX_URL
+ARG PIP_EXTRA_INDEX_URL
 # torch first, from the index of the chosen variant; `[train]` then finds it installed.
 RUN python -m venv /opt/venv \
- && /opt/venv/bin/pip install --index-url "https://download.pytorch.org/whl/${TORCH}" torch \
+ && /opt/venv/bin/pip install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch \
  && /opt/venv/bin/pip install "$(ls /wheels/pepnet-*.whl)[train]" \
  && /opt/venv/bin/python -c "import sys, torch; cuda = torch.version.cuda; \
 print('torch', torch.__version__, 'cuda', cuda); sys.exit((cuda is None) != ('${TORCH}' == 'cpu'))"

@@ -149,6 +149,8 @@ def test_ports_match_the_server_settings(monkeypatch):
     s = settings_from(compose_env(), monkeypatch)
     published = {int(p.rsplit(":", 1)[1]) for p in compose_server()["ports"]}
     assert published == {s.http_port, s.grpc_port}
+    # authentication is off by default, so the ports are published on loopback unless asked
+    assert all(p.startswith("${PUBLISH_ADDRESS:-127.0.0.1}:") for p in compose_server()["ports"])
 
     s = settings_from(k8s_env(), monkeypatch)
     ports = {p["name"]: p["containerPort"] for p in container()["ports"]}
@@ -392,8 +394,13 @@ def test_the_server_image_installs_only_the_serve_extra():
     assert json.loads(entrypoint) == ["pepnet", "serve", "--host", "0.0.0.0"]
 
     train = " ".join(instructions(DOCKERFILES["train"], "RUN"))
-    assert "[train]" in train and "[serve]" not in train and "download.pytorch.org/whl/${TORCH}" in train
-    assert "TORCH=cpu" in instructions(DOCKERFILES["train"], "ARG")
+    assert "[train]" in train and "[serve]" not in train
+    # the torch index is a build argument (a mirror, or pip's own index when empty), never hard-coded
+    args = instructions(DOCKERFILES["train"], "ARG")
+    assert "TORCH=cpu" in args and "TORCH_INDEX_URL=https://download.pytorch.org/whl/${TORCH}" in args
+    assert {"PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL"} <= set(args)
+    assert '${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch' in train
+    assert "download.pytorch.org" not in train
 
 
 def closure(extra: str) -> set[str]:
@@ -523,3 +530,26 @@ def test_the_health_check_follows_the_port_however_it_was_set(tmp_path, monkeypa
     monkeypatch.delenv("PEPNET_HTTP_PORT")
     assert check["http_port"](check["server_argv"](proc)) == check["DEFAULT_HTTP_PORT"]
     assert check["server_argv"](tmp_path / "none") == []
+
+
+def test_the_kserve_inference_service_serves_the_triton_repository(tmp_path):
+    """docker/k8s/kserve/: Triton on the repository `pepnet export --triton-repo` writes, under the
+    model name `pepnet serve` uses, so that clients' /v2/models/pepnet/... work against both."""
+    from pepnet import BUNDLED_MODEL
+    from pepnet.export.triton import write_triton_repo
+
+    (doc,) = yaml.safe_load_all((DOCKER / "k8s" / "kserve" / "inferenceservice.yaml").read_text())
+    assert (doc["apiVersion"], doc["kind"]) == ("serving.kserve.io/v1beta1", "InferenceService")
+    model = doc["spec"]["predictor"]["model"]
+    assert model["modelFormat"] == {"name": "triton"} and model["protocolVersion"] == "v2"
+    assert model["runtime"] == "kserve-tritonserver" and model["storageUri"].endswith("/triton")
+    assert [p["name"] for p in model["ports"]] == ["h2c"]  # gRPC
+    requests, limits = model["resources"]["requests"], model["resources"]["limits"]
+    assert float(requests["cpu"]) <= float(limits["cpu"])
+    # the repository: <storageUri>/pepnet/config.pbtxt and <storageUri>/pepnet/1/model.onnx
+    root = write_triton_repo(BUNDLED_MODEL, tmp_path / "triton")
+    assert root.name == ServerSettings().model_name
+    assert (root / "1" / "model.onnx").read_bytes() == BUNDLED_MODEL.read_bytes()
+    config = (root / "config.pbtxt").read_text()
+    assert f'name: "{root.name}"' in config and 'backend: "onnxruntime"' in config
+    assert doc["metadata"]["labels"]["app.kubernetes.io/name"] == "pepnet"
