@@ -211,7 +211,8 @@ class _Stream:
             )
             (read.future,) = engine.submit([window], read.deadline)
         except ServeError as err:
-            read.error = err
+            # without its traceback: its frames hold the message, and the error lives on in `read`
+            read.error = err.with_traceback(None)
         return read
 
     async def responses(self) -> AsyncIterator[pb.StreamPosesResponse]:
@@ -364,6 +365,9 @@ def grpc_options(engine: Engine) -> list[tuple[str, Any]]:
         ("grpc.http2.min_ping_interval_without_data_ms", int(s.grpc_min_client_ping_interval_s * 1000)),
         ("grpc.http2.max_pings_without_data", 0),
         ("grpc.so_reuseport", 0),  # a second server on the same port fails instead of sharing it
+        # a fixed 64 KiB flow-control window per stream: with BDP probing grpc grows it to megabytes,
+        # buffered for every stream whose windows the server is not reading (tested: +420 MiB)
+        ("grpc.http2.bdp_probe", 0),
         ("grpc.max_allowed_incoming_connections", s.grpc_max_connections),
         ("grpc.server_handshake_timeout_ms", int(s.header_timeout_s * 1000)),  # silent connections go
     ]

@@ -138,6 +138,15 @@ class PoseRequestJSON(BaseModel):
     model: str | None = Field(None, description="the served model's name (optional)")
 
 
+class _Envelope(BaseModel):
+    """PoseRequestJSON with its windows left for WindowJSON, one at a time."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    windows: list[Any]
+    model: str | None = None
+
+
 def _describe(value: Any) -> str:
     if isinstance(value, float) and not math.isfinite(value):
         return f"{value} (NaN and infinities are not numbers JSON allows here)"
@@ -164,11 +173,20 @@ def windows_from_json(body: Any, limits: Limits) -> tuple[list[Window], str | No
     """A parsed JSON body (one window, {"windows": [...]}, or [...]) -> the windows and the model name."""
     model = None
     if isinstance(body, dict) and "windows" in body:
+        # the envelope first, then window by window: each validation is one call that holds the
+        # GIL, and the loop gets its turn between windows (big bodies are parsed in a thread)
         try:
-            request = PoseRequestJSON.model_validate(body)
+            envelope = _Envelope.model_validate(body)
         except ValidationError as err:
             raise _validation_error(err, "") from None
-        items, prefix, model = request.windows, "windows", request.model
+        check_count(len(envelope.windows), limits, "windows")
+        items = []
+        for i, w in enumerate(envelope.windows):
+            try:
+                items.append(WindowJSON.model_validate(w))
+            except ValidationError as err:
+                raise _validation_error(err, f"windows[{i}].") from None
+        prefix, model = "windows", envelope.model
     elif isinstance(body, list):
         try:
             items = [WindowJSON.model_validate(w) for w in body]

@@ -3,10 +3,14 @@ runs without torch, and a missing, corrupt or incompatible model fails start-up 
 
 from __future__ import annotations
 
+import contextlib
+import json
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
+import time
 
 import grpc
 import numpy as np
@@ -151,3 +155,56 @@ def test_a_bad_setting_fails_clearly():
         env={"PEPNET_MAX_BATCH": "lots", "PATH": ""},
     )
     assert out.returncode == 2 and "max_batch" in out.stdout + out.stderr
+
+
+@pytest.mark.parametrize("door", ["http", "grpc"])
+def test_a_port_in_use_is_one_clear_line_and_exit_3(door):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = str(taken.getsockname()[1])
+        ports = {
+            "http": ["--http-port", port, "--grpc-port", "0"],
+            "grpc": ["--http-port", "0", "--grpc-port", port],
+        }
+        out = subprocess.run(
+            [sys.executable, "-m", "pepnet", "serve", "--model", str(tiny_model()), *ports[door]],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert out.returncode == 3, out.stderr
+    lines = [json.loads(line) for line in out.stderr.splitlines()]  # JSON lines only
+    errors = [line for line in lines if line["level"] == "error"]
+    assert len(errors) == 1 and errors[0]["msg"] == "cannot serve", lines
+    assert f"{door}: cannot listen on 127.0.0.1:{port}" in errors[0]["error"]
+
+
+def test_logs_stay_json_lines_when_clients_cancel_and_time_out():
+    server = ServeProcess("--model", str(tiny_model()), env={"PEPNET_MAX_QUEUE_DELAY_US": "50000"})
+    try:
+        grpc_port = server.wait_for("ready") and server.wait_for("listening")["grpc_port"]
+        window = window_message(real_windows()[0])
+        with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as ch:
+            stub = pb_grpc.PoseServiceStub(ch)
+            for i in range(30):
+                future = stub.Predict.future(
+                    pb.PredictRequest(windows=[window] * 4), timeout=0.005 * (i % 5 + 1)
+                )
+                if i % 3 == 0:
+                    future.cancel()
+                with contextlib.suppress(grpc.RpcError, grpc.FutureCancelledError):
+                    future.result()
+                stream = stub.StreamPoses(iter([pb.StreamPosesRequest(window=window)] * 3), timeout=0.02)
+                with contextlib.suppress(grpc.RpcError):
+                    next(stream)
+                    stream.cancel()
+            stub.GetModelInfo(pb.GetModelInfoRequest())  # still serving
+        time.sleep(1)
+    finally:
+        server.proc.send_signal(signal.SIGTERM)
+        server.proc.wait(30)
+        server.close()
+    raw = [line for line in server.lines if set(line) == {"msg"}]  # what did not parse as JSON
+    assert raw == []
+    assert not [line for line in server.lines if "never retrieved" in json.dumps(line)]
