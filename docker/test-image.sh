@@ -80,6 +80,8 @@ cleanup() {
   buildah umount "$ctr" > /dev/null 2>&1 || true
   buildah rm "$ctr" > /dev/null 2>&1 || true
   rm -rf "$work"
+  # earlier builds' untagged layers (the tagged base and image stay), so runs do not fill the disk
+  buildah rmi --prune > /dev/null 2>&1 || true
 }
 trap cleanup EXIT
 mnt=$(buildah mount "$ctr")
