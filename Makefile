@@ -43,7 +43,7 @@ proto: install
 # pytest's tests/test_client_typescript.py runs its node tests against a real server once it is built.
 TS := clients/typescript
 $(TS)/node_modules/.installed: $(TS)/package-lock.json
-	cd $(TS) && npm ci --no-audit --no-fund
+	cd $(TS) && npm ci --no-audit --no-fund --ignore-scripts
 	touch $@
 clients-setup: $(TS)/node_modules/.installed
 	cd $(TS) && npm run --silent build

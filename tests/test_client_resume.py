@@ -5,18 +5,24 @@ port; every window answered exactly once, in order, with onnxruntime's pose. The
 
 from __future__ import annotations
 
+import json
+import shutil
 import signal
+import subprocess
 import threading
 import time
+from pathlib import Path
 
 import grpc
 import numpy as np
 import pytest
-from client_support import Server, stream_windows
+from client_support import CLIENTS, Server, stream_windows
 from pepnet_client import Backoff, Pose, PoseClient, PoseError, StreamSession, Window
 from server_support import ServerThread, metric, real_windows
 
 COUNT = 2000
+NODE = shutil.which("node")
+DRIVER = CLIENTS / "typescript" / "dist" / "test" / "resume-driver.js"
 
 
 def as_windows(events: list[dict[str, np.ndarray]]) -> list[Window]:
@@ -27,14 +33,39 @@ def pose_row(p: Pose) -> list[float]:
     return [*p.translation, *p.quaternion, *p.euler]
 
 
+class KillAndRestart:
+    """The choreography of both SDKs' tests: two servers A and B; after 500 answers A gets SIGTERM
+    (it drains: answers what it read, ends the stream); after 1,200 (B is serving the stream now)
+    B gets SIGKILL and A is started again on its ports."""
+
+    def __init__(self) -> None:
+        self.a, self.b = Server().start(wait=False), Server().start(wait=False)
+        for s in (self.a, self.b):
+            assert s.process is not None
+            s.process.wait_for("ready")
+
+    def on_answer(self, answered: int) -> None:
+        a, b = self.a.process, self.b.process
+        assert a is not None and b is not None
+        if answered == 500:
+            a.proc.send_signal(signal.SIGTERM)
+        if answered == 1200:
+            assert a.proc.wait(30) == 0  # the drained server exited cleanly
+            b.proc.kill()
+            self.a.start(wait=False)
+
+    def check(self, targets: list[str]) -> None:
+        assert targets[:2] == [self.a.target, self.b.target] and targets[-1] == self.a.target
+        assert self.a.process is not None and any(self.a.process.logs("ready"))  # the restarted A served
+
+    def close(self) -> None:
+        self.a.close()
+        self.b.close()
+
+
 def test_sigterm_and_sigkill_mid_stream_every_window_answered_exactly_once():
     events, expected = stream_windows(COUNT)
     windows = as_windows(events)
-    a, b = Server().start(wait=False), Server().start(wait=False)
-    for s in (a, b):
-        assert s.process is not None
-        s.process.wait_for("ready")
-    restarted: list[Server] = []
     pulled = []
 
     def source():
@@ -43,37 +74,72 @@ def test_sigterm_and_sigkill_mid_stream_every_window_answered_exactly_once():
             yield w
 
     answers: list[Pose | PoseError] = []
+    servers = KillAndRestart()
     try:
-        with PoseClient(grpc_target=a.target) as client:
+        with PoseClient(grpc_target=servers.a.target) as client:
             session = client.stream(
-                source(), fallback_targets=[b.target], window_timeout_s=120, max_in_flight=32,
+                source(), fallback_targets=[servers.b.target], window_timeout_s=120, max_in_flight=32,
                 backoff=Backoff(initial_s=0.05, max_s=0.5),
             )  # fmt: skip
             with session:
                 for answer in session:
                     answers.append(answer)
-                    if len(answers) == 500:  # drain A: it answers what it read and ends the stream
-                        assert a.process is not None
-                        a.process.proc.send_signal(signal.SIGTERM)
-                    if len(answers) == 1200:  # B is now serving the stream: kill it, start A again
-                        assert a.process is not None and b.process is not None
-                        assert a.process.proc.wait(30) == 0
-                        b.process.proc.kill()
-                        restarted.append(a.start(wait=False))
+                    servers.on_answer(len(answers))
                 stats = session.stats
+        servers.check(stats.targets)
     finally:
-        a.close()
-        b.close()
+        servers.close()
     assert all(isinstance(x, Pose) for x in answers), [x for x in answers if not isinstance(x, Pose)][:3]
     assert [x.seq for x in answers] == list(range(COUNT))  # each window once, in order, none lost
     assert [x.timestamp_us for x in answers] == [w.timestamp_us for w in windows]
     np.testing.assert_allclose([pose_row(x) for x in answers], expected, atol=1e-5)
     assert pulled == list(range(COUNT))  # each window taken from the caller once
     assert stats.gave_up == 0 and stats.poses == COUNT
-    assert stats.targets[:2] == [a.target, b.target] and stats.targets[-1] == a.target
     assert stats.resent > 0  # the windows B had taken when it died went again to the restarted A
     assert stats.max_buffered <= 32
-    assert a.process is not None and any(a.process.logs("ready"))
+
+
+@pytest.mark.skipif(
+    NODE is None or not DRIVER.is_file(), reason="node or the built TypeScript SDK is missing"
+)
+def test_typescript_session_sigterm_and_sigkill_mid_stream(tmp_path: Path):
+    from server_support import real_windows as distinct
+
+    events, expected = stream_windows(COUNT)
+    (tmp_path / "windows.json").write_text(
+        json.dumps([{k: v.tolist() for k, v in w.items()} for w in distinct()])
+    )
+    servers = KillAndRestart()
+    lines = []
+    try:
+        env = {
+            "PATH": str(Path(NODE).parent),  # type: ignore[arg-type]
+            "PEPNET_RESUME_TARGETS": f"{servers.a.target},{servers.b.target}",
+            "PEPNET_RESUME_WINDOWS": str(tmp_path / "windows.json"),
+            "PEPNET_RESUME_COUNT": str(COUNT),
+        }
+        with subprocess.Popen([str(NODE), str(DRIVER)], stdout=subprocess.PIPE, text=True, env=env) as node:
+            assert node.stdout is not None
+            for line in node.stdout:
+                lines.append(json.loads(line))
+                servers.on_answer(len(lines))
+            assert node.wait(60) == 0
+        *answers, last = lines
+        servers.check(last["stats"]["targets"])
+    finally:
+        servers.close()
+    assert all("pose" in a for a in answers), [a for a in answers if "pose" not in a][:3]
+    assert [a["seq"] for a in answers] == list(range(COUNT))
+    assert [a["t"] for a in answers] == [int(w["t"][-1]) for w in events]
+    np.testing.assert_allclose([a["pose"] for a in answers], expected, atol=1e-5)
+    stats = last["stats"]
+    assert last["pulled"] == list(range(COUNT))
+    assert (
+        stats["gaveUp"] == 0
+        and stats["poses"] == COUNT
+        and stats["resent"] > 0
+        and stats["maxBuffered"] <= 32
+    )
 
 
 @pytest.fixture(scope="module")

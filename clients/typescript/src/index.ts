@@ -4,5 +4,9 @@ export { Windower, makeWindow, relativePoints, sampleIndices, timestampUs } from
 export type { Events, Window } from "./windower";
 export { encodeWindow } from "./encode";
 export type { EncodedWindow } from "./encode";
-export { PoseClient, PoseError } from "./client";
-export type { Pose, PoseClientOptions, Transport } from "./client";
+export { PoseClient } from "./client";
+export type { InferredPose, ModelInfo, PoseClientOptions, Transport } from "./client";
+export { PoseError } from "./pose";
+export type { Pose } from "./pose";
+export { StreamSession, retryable } from "./session";
+export type { Answer, Backoff, Policy, StreamOptions, StreamStats } from "./session";
