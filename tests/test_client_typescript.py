@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from server_support import N, ServerThread, direct
+from server_support import N, ServerThread, direct, tiny_model
 
 from pepnet.events import cut_windows
 
@@ -40,6 +40,7 @@ def test_typescript_sdk_against_a_real_server(tmp_path):
             "PEPNET_TEST_SERVER": server.url,
             "PEPNET_TEST_GRPC": server.target,
             "PEPNET_TEST_EXPECTED": str(expected),
+            "PEPNET_TEST_MODEL": str(tiny_model()),
         }
         run = subprocess.run(
             [NODE, "--test", *map(str, sorted((PACKAGE / "dist" / "test").glob("*.test.js")))],

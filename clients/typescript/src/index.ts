@@ -10,3 +10,5 @@ export { PoseError } from "./pose";
 export type { Pose } from "./pose";
 export { StreamSession, retryable } from "./session";
 export type { Answer, Backoff, Policy, StreamOptions, StreamStats } from "./session";
+export { LocalPoseModel, pepnetMetadata } from "./local";
+export type { LocalOptions } from "./local";
