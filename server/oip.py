@@ -16,43 +16,18 @@ import numpy as np
 import orjson
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
 from pepnet import __version__
 from pepnet.server.core import ServeError, invalid
 from pepnet.server.engine import Engine, State, wait_all
 from pepnet.server.httputil import BodyReader, json_response, unless_disconnected
 from pepnet.server.model import INPUT, OUTPUTS
+from pepnet.server.schemas import InferRequest, OutputWanted
 from pepnet.server.validation import Limits, check_count, check_points, require_model
 
 VERSION = "1"
 BINARY_HEADER = "inference-header-content-length"
-
-
-class TensorIn(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    name: str
-    datatype: str
-    shape: list[int]
-    parameters: dict[str, Any] = Field(default_factory=dict)
-    data: Any = None
-
-
-class OutputWanted(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    name: str
-    parameters: dict[str, Any] = Field(default_factory=dict)
-
-
-class InferRequest(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    id: str | None = None
-    parameters: dict[str, Any] = Field(default_factory=dict)
-    inputs: list[TensorIn]
-    outputs: list[OutputWanted] | None = None
 
 
 def _split_body(body: bytes, header_length: str | None) -> tuple[bytes, bytes]:

@@ -4,11 +4,9 @@
 from __future__ import annotations
 
 import re
-from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
-from pydantic import BaseModel
 from starlette.datastructures import Headers
 from starlette.types import Message, Receive, Scope, Send
 
@@ -18,36 +16,14 @@ from pepnet.server.core import RETRY, Call, ServeError, invalid, unauthenticated
 from pepnet.server.engine import Engine
 from pepnet.server.httputil import BodyReader, json_response, parse_json, unless_disconnected
 from pepnet.server.oip import oip_router
-from pepnet.server.validation import (
-    Limits,
-    PoseRequestJSON,
-    Window,
-    WindowJSON,
-    require_model,
-    windows_from_json,
-)
+from pepnet.server.openapi import PROTOBUF, document
+from pepnet.server.schemas import PoseJSON, PoseResponseJSON
+from pepnet.server.validation import Limits, Window, require_model, windows_from_json
 
-PROTOBUF = "application/x-protobuf"
 PROTOBUF_TYPES = {PROTOBUF, "application/protobuf", "application/vnd.google.protobuf"}
 HEALTH_PATHS = {"/v2/health/live", "/v2/health/ready"}
 OPEN_MODEL_READY = re.compile(r"/v2/models/[^/]+/ready")  # a health check too (open-health rule)
 DOC_PATHS = {"/docs", "/docs/oauth2-redirect", "/openapi.json", "/redoc"}
-
-
-class PoseJSON(BaseModel):
-    seq: int
-    timestamp_us: int
-    translation: list[float]
-    quaternion: list[float]
-    euler: list[float]
-    compute_us: int
-    queue_us: int
-    batch_size: int
-
-
-class PoseResponseJSON(BaseModel):
-    poses: list[PoseJSON]
-    model: str
 
 
 def timeout_header(request: Request) -> float | None:
@@ -101,23 +77,6 @@ def create_app(engine: Engine) -> Gate:
             f"`Content-Type: {PROTOBUF}` with a serialized `pepnet.v1.PredictRequest` (the answer is a "
             "`PredictResponse`, unless `Accept: application/json`). Optional header `X-Timeout-Ms`."
         ),
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {
-                    "application/json": {
-                        "schema": {
-                            "oneOf": [
-                                {"$ref": "#/components/schemas/WindowJSON"},
-                                {"$ref": "#/components/schemas/PoseRequestJSON"},
-                                {"type": "array", "items": {"$ref": "#/components/schemas/WindowJSON"}},
-                            ]
-                        }
-                    },
-                    PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
-                },
-            }
-        },
     )
     async def poses(request: Request) -> Response:
         timeout = timeout_header(request)
@@ -137,7 +96,7 @@ def create_app(engine: Engine) -> Gate:
         if PROTOBUF in accept or (media in PROTOBUF_TYPES and "json" not in accept):
             reply = wire.predict_response(windows, results, settings.model_name)
             return Response(reply.SerializeToString(), media_type=PROTOBUF)
-        poses = [wire.pose_json(w, r) for w, r in zip(windows, results, strict=True)]
+        poses = [PoseJSON.of(w.seq, w.timestamp_us, r) for w, r in zip(windows, results, strict=True)]
         return json_response({"poses": poses, "model": settings.model_name})
 
     @app.get("/v1/model", summary="The served model and the input limits")
@@ -149,28 +108,9 @@ def create_app(engine: Engine) -> Gate:
         return Response(engine.metrics.render(), media_type="text/plain; version=0.0.4")
 
     app.include_router(oip_router(engine, bodies))
-    add_schemas(app, WindowJSON, PoseRequestJSON)
-    return Gate(app, engine, bodies)
-
-
-def add_schemas(app: FastAPI, *models: type[BaseModel]) -> None:
-    """Put the JSON request models into the OpenAPI components (the body is parsed by hand)."""
-    base = app.openapi
-
-    def openapi() -> dict[str, Any]:
-        if app.openapi_schema is None:
-            schema = base()
-            components = schema.setdefault("components", {}).setdefault("schemas", {})
-            for model in models:
-                s = model.model_json_schema(ref_template="#/components/schemas/{model}")
-                components.update(s.pop("$defs", {}))
-                components[model.__name__] = s
-            schema["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
-            schema["security"] = [{"bearer": []}]
-            app.openapi_schema = schema
-        return app.openapi_schema
-
-    app.openapi = openapi  # type: ignore[method-assign]
+    gate = Gate(app, engine, bodies)
+    document(app, engine, gate.is_open)
+    return gate
 
 
 def route_of(scope: Scope) -> str:

@@ -1,4 +1,5 @@
-"""Request validation: every window that reaches the batcher has passed these rules.
+"""Request validation: every window that reaches the batcher has passed these rules (the byte
+layout of protobuf windows is in wire.py, the JSON models in schemas.py).
 
 Each rule broken is a ServeError that names the field (`windows[2].x`) and the
 rule (`must be < sensor width 240, got 300 at index 7`). The same rules hold for
@@ -13,17 +14,10 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
 from pepnet.server.core import ServeError, invalid
-
-# The little-endian layout of the byte fields (proto/pepnet/v1/pose_service.proto).
-DTYPES: dict[str, np.dtype[Any]] = {
-    "t": np.dtype("<i8"),
-    "x": np.dtype("<u2"),
-    "y": np.dtype("<u2"),
-    "p": np.dtype("u1"),
-}
+from pepnet.server.schemas import Envelope, WindowJSON
 
 
 @dataclass(frozen=True)
@@ -91,60 +85,7 @@ def check_window(arrays: dict[str, np.ndarray], seq: int, limits: Limits, where:
     )
 
 
-# --- protobuf windows -----------------------------------------------------------------------
-
-
-def window_from_bytes(
-    num_events: int, fields: dict[str, bytes], seq: int, limits: Limits, where: str = ""
-) -> Window:
-    """fields: the t, x, y (required) and p (may be empty) byte strings of an EventWindow."""
-    arrays: dict[str, np.ndarray] = {}
-    for name, dtype in DTYPES.items():
-        raw = fields[name]
-        if name == "p" and not raw:
-            continue
-        if len(raw) % dtype.itemsize:
-            raise invalid(
-                f"{where}{name}",
-                f"byte length {len(raw)} is not a multiple of {dtype.itemsize} ({dtype.name} little-endian)",
-            )
-        arrays[name] = np.frombuffer(raw, dtype=dtype)
-    if num_events != len(arrays["t"]):
-        raise invalid(f"{where}num_events", f"is {num_events} but t holds {len(arrays['t'])} events")
-    return check_window(arrays, seq, limits, where)
-
-
 # --- JSON windows -------------------------------------------------------------------------
-
-
-class WindowJSON(BaseModel):
-    """One window as JSON arrays: one element per event, in time order."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    t: list[int] = Field(description="timestamps, integer microseconds, non-decreasing")
-    x: list[int] = Field(description="pixel columns, 0 <= x < sensor width")
-    y: list[int] = Field(description="pixel rows, 0 <= y < sensor height")
-    p: list[int] | None = Field(None, description="polarities 0/1 (optional: the model does not use them)")
-    seq: int | None = Field(None, ge=0, description="your sequence number, echoed in the pose")
-
-
-class PoseRequestJSON(BaseModel):
-    """Several windows; a bare window object, or a JSON array of them, are accepted too."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    windows: list[WindowJSON]
-    model: str | None = Field(None, description="the served model's name (optional)")
-
-
-class _Envelope(BaseModel):
-    """PoseRequestJSON with its windows left for WindowJSON, one at a time."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    windows: list[Any]
-    model: str | None = None
 
 
 def _describe(value: Any) -> str:
@@ -176,7 +117,7 @@ def windows_from_json(body: Any, limits: Limits) -> tuple[list[Window], str | No
         # the envelope first, then window by window: each validation is one call that holds the
         # GIL, and the loop gets its turn between windows (big bodies are parsed in a thread)
         try:
-            envelope = _Envelope.model_validate(body)
+            envelope = Envelope.model_validate(body)
         except ValidationError as err:
             raise _validation_error(err, "") from None
         check_count(len(envelope.windows), limits, "windows")

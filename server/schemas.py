@@ -1,0 +1,114 @@
+"""The JSON bodies of the REST door, one pydantic model each: the /v1/poses request and answer, the
+error body of every door, and the Open Inference Protocol's request. The OpenAPI document is built
+from these (rest.py adds the server's limits); the rules they cannot state are in validation.py."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from pepnet.server.batcher import Result
+
+UINT64_MAX = 2**64 - 1  # seq is a uint64 on the wire
+
+
+class WindowJSON(BaseModel):
+    """One window as JSON arrays: one element per event, in time order."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    t: list[int] = Field(description="timestamps, integer microseconds, non-decreasing")
+    x: list[int] = Field(description="pixel columns, 0 <= x < sensor width")
+    y: list[int] = Field(description="pixel rows, 0 <= y < sensor height")
+    p: list[int] | None = Field(None, description="polarities 0/1 (optional: the model does not use them)")
+    seq: int | None = Field(None, ge=0, le=UINT64_MAX, description="your sequence number, echoed in the pose")
+
+
+class PoseRequestJSON(BaseModel):
+    """Several windows; a bare window object, or a JSON array of them, are accepted too."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    windows: list[WindowJSON]
+    model: str | None = Field(None, description="the served model's name (optional)")
+
+
+class Envelope(BaseModel):
+    """PoseRequestJSON with its windows left for WindowJSON, one at a time."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    windows: list[Any]
+    model: str | None = None
+
+
+class PoseJSON(BaseModel):
+    """The camera pose at a window's last event."""
+
+    seq: int = Field(description="the window's seq, as sent (its index in the request when not sent)")
+    timestamp_us: int = Field(description="the window's last timestamp")
+    translation: list[float] = Field(min_length=3, max_length=3, description="metres")
+    quaternion: list[float] = Field(min_length=4, max_length=4, description="x, y, z, w")
+    euler: list[float] = Field(min_length=3, max_length=3, description="radians")
+    compute_us: int = Field(description="model time of the batch that held this window")
+    queue_us: int = Field(description="time the window waited for its batch")
+    batch_size: int = Field(description="windows in that batch")
+
+    @classmethod
+    def of(cls, seq: int, timestamp_us: int, r: Result) -> dict[str, Any]:
+        """The JSON object of one answered window (built unvalidated: the numbers are the server's)."""
+        return cls.model_construct(
+            seq=seq,
+            timestamp_us=timestamp_us,
+            translation=r.translation.tolist(),
+            quaternion=r.quaternion.tolist(),
+            euler=r.euler.tolist(),
+            compute_us=round(r.compute_s * 1e6),
+            queue_us=round(r.queue_s * 1e6),
+            batch_size=r.batch_size,
+        ).model_dump()
+
+
+class PoseResponseJSON(BaseModel):
+    poses: list[PoseJSON]
+    model: str
+
+
+class ErrorJSON(BaseModel):
+    """Every refusal, on every REST route: `error` is the Open Inference Protocol's field."""
+
+    error: str = Field(
+        description="`field: rule`, e.g. `x: must be in [0, 240) (sensor width), got 300 at index 0`"
+    )
+    reason: str = Field(description="the reason's name, the same on gRPC (pepnet-reason) and in the metrics")
+    field: str | None = Field(description="the offending field, when there is one")
+
+
+class TensorIn(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    name: str
+    datatype: str
+    shape: list[int]
+    parameters: dict[str, Any] = Field(default_factory=dict)
+    data: Any = None
+
+
+class OutputWanted(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    name: str
+    parameters: dict[str, Any] = Field(default_factory=dict)
+
+
+class InferRequest(BaseModel):
+    """The Open Inference Protocol's inference request (the binary tensor extension appends raw
+    tensor bytes after this JSON header)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: str | None = None
+    parameters: dict[str, Any] = Field(default_factory=dict)
+    inputs: list[TensorIn]
+    outputs: list[OutputWanted] | None = None
