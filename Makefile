@@ -45,7 +45,11 @@ TS := clients/typescript
 $(TS)/node_modules/.installed: $(TS)/package-lock.json
 	cd $(TS) && npm ci --no-audit --no-fund --ignore-scripts
 	touch $@
-clients-setup: $(TS)/node_modules/.installed
+# evo (PyPI) reads the TUM files `pepnet-client stream` writes; tests/test_client_files.py runs its reader.
+$(VENV)/.evo-installed: | $(STAMP)
+	$(BIN)/pip install --quiet "evo==1.38.1"
+	touch $@
+clients-setup: $(TS)/node_modules/.installed $(VENV)/.evo-installed
 	cd $(TS) && npm run --silent build
 
 clients-test: install clients-setup
