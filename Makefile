@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv install lint typecheck test run bench proto clean clients-setup clients-test
+.PHONY: venv install lint typecheck test run bench proto clean clients-setup clients-test clients-python demo
 
 venv: $(BIN)/python
 $(BIN)/python:
@@ -51,6 +51,16 @@ $(VENV)/.evo-installed: | $(STAMP)
 	touch $@
 clients-setup: $(TS)/node_modules/.installed $(VENV)/.evo-installed
 	cd $(TS) && npm run --silent build
+
+# The Python SDK into the venv (editable; hatchling writes nothing into clients/python), for `pepnet demo`.
+$(VENV)/.client-installed: clients/python/pyproject.toml | $(STAMP)
+	$(BIN)/pip install --quiet --no-deps -e clients/python
+	touch $@
+clients-python: $(VENV)/.client-installed
+
+# Serve the bundled model, stream a simulated sequence through the Python SDK, plot (demo/trajectory.png).
+demo: install clients-python
+	$(BIN)/pepnet demo --out demo
 
 clients-test: install clients-setup
 	cd $(TS) && npm test

@@ -151,6 +151,25 @@ def simulate(
     )
 
 
+@app.command()
+def demo(
+    out: Annotated[str, typer.Option(help="Folder for trajectory.png, poses.txt and demo.json.")] = "demo",
+    scene: Annotated[str, typer.Option(help="shapes or poster (a benchmark scene).")] = "shapes",
+    motion: Annotated[str, typer.Option(help="rotation, translation or 6dof.")] = "6dof",
+    windows: Annotated[int, typer.Option(help="Windows to stream (from the sequence's start).")] = 400,
+) -> None:
+    """Serve the bundled model, stream a simulated sequence through the Python SDK over gRPC, print the
+    median errors and poses/s, and plot predicted against true trajectory (pepnet/demo.py)."""
+    from pathlib import Path
+
+    from pepnet.demo import run
+
+    try:
+        run(Path(out), scene=scene, motion=motion, windows=windows)
+    except (ValueError, RuntimeError) as err:
+        raise typer.BadParameter(str(err)) from None
+
+
 benchmark_app = typer.Typer(help="The simulated benchmark of docs/RESULTS.md.", no_args_is_help=True)
 app.add_typer(benchmark_app, name="benchmark")
 
