@@ -3,6 +3,7 @@ on a request's headers (uvicorn has neither; a silent or slowloris connection wo
 descriptor for ever). Keep-alive idle time is uvicorn's own `timeout_keep_alive`; the body's time
 limit is the app's (httputil.read_body).
 
+Answers written here (the parser's 400s too) are JSON like every other.
 A connection over the cap gets a JSON 503 (`too_many_connections`, Retry-After) and is closed at
 once; the refusals are counted, and logged at most once per `LOG_EVERY_S` with their count.
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from http import HTTPStatus
 from typing import Any
 
 import orjson
@@ -26,7 +28,7 @@ LOG_EVERY_S = 10.0
 
 def _answer(err: ServeError, headers: str = "") -> bytes:
     body = orjson.dumps(err.to_json())
-    status = f"{err.http_status} {'Service Unavailable' if err.http_status == 503 else 'Request Timeout'}"
+    status = f"{err.http_status} {HTTPStatus(err.http_status).phrase}"
     return (
         f"HTTP/1.1 {status}\r\ncontent-type: application/json\r\ncontent-length: {len(body)}\r\n"
         f"connection: close\r\n{headers}\r\n"
@@ -84,6 +86,10 @@ def limited_protocol(metrics: Metrics, max_connections: int, header_timeout_s: f
                 return
             self._disarm()
             super().connection_lost(exc)
+
+        def send_400_response(self, msg: str) -> None:  # uvicorn's is text/plain
+            self.transport.write(_answer(ServeError("malformed", f"request: {msg}", "request")))
+            self.transport.close()
 
         def on_message_begin(self) -> None:
             super().on_message_begin()

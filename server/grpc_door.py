@@ -88,6 +88,8 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
         self, request: pb.GetModelInfoRequest, context: grpc.aio.ServicerContext
     ) -> pb.ModelInfo:
         async def work(call: Call) -> pb.ModelInfo:
+            if isinstance(request, Malformed):
+                raise ServeError("malformed", request.message, "message")
             return pb.ModelInfo(**self.engine.info())
 
         return await self._unary("GetModelInfo", context, work)

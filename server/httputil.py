@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import orjson
 from fastapi import Request
 from fastapi.responses import Response
+from starlette.requests import ClientDisconnect
 
 from pepnet.server.core import ServeError
 
@@ -60,6 +61,8 @@ class BodyReader:
                     self._reading.discard(timer)
         except BaseException as err:
             self.budget.give(size)
+            if isinstance(err, ClientDisconnect):
+                raise ServeError("cancelled", "client: disconnected while sending the body") from None
             if not isinstance(err, TimeoutError):
                 raise
             if self.stopped:

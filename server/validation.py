@@ -185,5 +185,5 @@ def check_points(events: npt.NDArray[np.float32], limits: Limits) -> None:
 def require_model(name: str | None, served: str) -> None:
     if name and name != served:
         raise ServeError(
-            "unknown_model", f"model: no model {name!r} here; this server serves {served!r}", "model"
+            "unknown_model", f"model: no model {_describe(name)} here; this server serves {served!r}", "model"
         )
