@@ -14,6 +14,8 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from pepnet.files import write_bytes_atomic
+
 MANIFEST = "benchmark.json"
 
 
@@ -60,7 +62,7 @@ def build(out_dir: str | Path, duration_s: float = 10.0, only: list[str] | None 
             continue
         path = Path(simulate_sequence(folder, s.scene, s.motion, duration_s, s.seed))
         known[s.name] = {"name": s.name, "path": str(path.relative_to(out)), "recipe": recipe}
-        manifest_path.write_text(json.dumps({"sequences": list(known.values())}, indent=2))
+        write_bytes_atomic(manifest_path, json.dumps({"sequences": list(known.values())}, indent=2).encode())
         paths.append(path)
     return paths
 

@@ -1,8 +1,9 @@
-"""Files written whole or not at all: a temporary file beside the target, then a rename.
+"""Files written whole or not at all: a temporary file beside the target, fsynced, then a rename,
+and the folder fsynced so that the rename itself survives a power cut.
 
 Every writer of a result (checkpoints, exported models, caches, simulated
-sequences, evaluation reports) goes through here, so a crash or a full disk
-never leaves a half-written file under the real name.
+sequences, benchmark manifests, evaluation reports) goes through here, so a
+crash or a full disk never leaves a half-written file under the real name.
 """
 
 from __future__ import annotations
@@ -22,11 +23,23 @@ def atomic_write(path: Path) -> Iterator[BinaryIO]:
     try:
         with os.fdopen(fd, "wb") as f:
             yield f
+            f.flush()
+            os.fsync(f.fileno())  # the bytes are on disk before the name points at them
         os.chmod(tmp, 0o644)  # mkstemp makes it private; the result is as readable as any file
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    fsync_dir(path.parent)
+
+
+def fsync_dir(folder: Path) -> None:
+    """Make a rename in `folder` durable (POSIX: the directory entry lives in the folder's data)."""
+    fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:

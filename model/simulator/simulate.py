@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from pepnet.files import write_bytes_atomic
 from pepnet.model.data.ijrr import write_calib, write_events, write_groundtruth
 from pepnet.model.data.types import Calibration, Events, Trajectory
 from pepnet.model.simulator.camera import DAVIS240C, SENSOR, pixel_rays, project
@@ -143,7 +144,7 @@ def write_sequence(sim: Simulation, out_dir: str | Path) -> Path:
         "samples": len(sim.sample_times_us),
         "wall_seconds": round(sim.seconds, 2),
     }
-    (out / "simulation.json").write_text(json.dumps(recipe, indent=2) + "\n")
+    write_bytes_atomic(out / "simulation.json", (json.dumps(recipe, indent=2) + "\n").encode())
     return out
 
 
