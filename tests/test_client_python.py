@@ -21,21 +21,32 @@ from pepnet_client import Pose, PoseClient, PoseError, Window, Windower  # noqa:
 
 CASES = json.loads((CLIENTS / "vectors" / "windows.json").read_text())["cases"]
 SAMPLING = json.loads((CLIENTS / "vectors" / "sampling.json").read_text())["cases"]
+REFUSALS = json.loads((CLIENTS / "vectors" / "refusals.json").read_text())["cases"]
 
 
-def push_in_chunks(windower: Windower, events: dict[str, list[int]], chunk: int | str) -> list[Window]:
+def push_in_chunks(
+    windower: Windower, events: dict[str, list[int]], chunk: int | str | list[int]
+) -> list[Window]:
+    """Push the stream in chunks of one size ("all": one push), or of the sizes listed (0: empty)."""
     total = len(events["t"])
-    size = total if chunk == "all" else int(chunk)
-    windows = []
-    for a in range(0, total, max(size, 1)):
-        windows += windower.push(*(np.asarray(events[k][a : a + size], dtype=np.int64) for k in "txyp"))
+    if isinstance(chunk, list):
+        sizes = chunk
+    else:
+        size = max(total if chunk == "all" else int(chunk), 1)
+        sizes = [min(size, total - a) for a in range(0, total, size)]
+    windows, a = [], 0
+    for size in sizes:
+        part = [np.asarray(events[k][a : a + size], dtype=np.int64) for k in "txy"]
+        p = np.asarray(events["p"][a : a + size], dtype=np.int64) if "p" in events else None
+        windows += windower.push(*part, p)
+        a += size
     return windows
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c["name"] for c in CASES])
 def test_windower_matches_the_vectors(case):
-    for chunk in case["chunks"]:
-        windower = Windower(case["n"])
+    for chunk in case["chunks"] + case["schedules"]:
+        windower = Windower(case["n"], first_seq=case["first_seq"])
         windows = push_in_chunks(windower, case["events"], chunk)
         assert len(windows) == len(case["windows"]), f"chunks of {chunk}"
         assert windower.pending == case["tail"]
@@ -58,14 +69,26 @@ def test_sampling_matches_the_vectors(case):
     assert sample_indices(case["m"], case["n"]).tolist() == case["indices"]
 
 
+@pytest.mark.parametrize("case", REFUSALS, ids=[c["name"] for c in REFUSALS])
+def test_windower_refuses_what_the_vectors_refuse(case):
+    windower = Windower(case["n"])
+    *accepted, refused = case["chunks"]
+    for chunk in accepted:
+        windower.push(chunk["t"], chunk["x"], chunk["y"], chunk.get("p"))
+    with pytest.raises(ValueError) as caught:
+        windower.push(refused["t"], refused["x"], refused["y"], refused.get("p"))
+    assert str(caught.value) == case["error"]
+
+
 def test_windower_refuses_bad_chunks():
     w = Windower(4)
     with pytest.raises(ValueError, match=r"events: t, x, y \(and p\) need the same length, got t 3, x 2"):
         w.push([1, 2, 3], [0, 0], [0, 0, 0])
     with pytest.raises(ValueError, match="t: must hold integers"):
         w.push([0.5, 1.0], [0, 0], [0, 0])
-    with pytest.raises(ValueError, match=r"x: values must fit in uint16, got -1\.\.3"):
+    with pytest.raises(ValueError, match=r"x: must hold integers in \[0, 65535\], got -1 at index 0"):
         w.push([1, 2], [-1, 3], [0, 0])
+    assert Windower(4).push(np.array([1.0, 2.0]), [0, 0], [0, 0]) == []  # whole microseconds as floats: fine
     w.push([1, 2], [0, 0], [0, 0], [1, 0])
     with pytest.raises(ValueError, match="p: this stream's first chunk came with polarities"):
         w.push([3], [0], [0])

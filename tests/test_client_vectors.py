@@ -23,7 +23,7 @@ def _generator():
 
 def test_committed_vectors_match_the_reference(tmp_path):
     fresh = _generator().generate(tmp_path)
-    assert sorted(p.name for p in fresh) == ["sampling.json", "windows.json"]
+    assert sorted(p.name for p in fresh) == ["refusals.json", "sampling.json", "windows.json"]
     for path in fresh:
         assert path.read_bytes() == (VECTORS / path.name).read_bytes(), (
             f"clients/vectors/{path.name} is stale: run `python clients/vectors/generate.py` and commit it"
@@ -44,3 +44,13 @@ def test_vectors_cover_the_edge_cases():
         assert c["tail"] == len(c["events"]["t"]) - (bounds[-1][1] if bounds else 0) <= c["n"]
     assert max(cases["large-timestamps"]["events"]["t"]) >= 2**52  # every byte of t in use
     assert np.asarray(cases["ijrr-N"]["events"]["x"]).max() < 240
+    burst = cases["empty-chunks-and-burst"]  # empty chunks, a chunk completing windows behind a tail
+    assert all(0 in plan for plan in burst["schedules"]) and len(burst["windows"]) == 3
+    assert "p" not in cases["no-polarity"]["events"]
+    assert all(w["encoded_hex"]["p"] == "" for w in cases["no-polarity"]["windows"])
+    assert [w["seq"] for w in cases["first-seq"]["windows"]] == [41, 42]
+    across = cases["equal-across-boundary"]["events"]["t"]
+    assert across[7] == across[8] == across[9] == across[10]  # window 0 ends at event 8, window 1 starts at 9
+    assert len(cases["huge-chunk"]["windows"]) == 200
+    refusals = {c["name"] for c in json.loads((VECTORS / "refusals.json").read_text())["cases"]}
+    assert {"fraction", "beyond-2^53", "lengths", "p-then-none", "none-then-p"} <= refusals

@@ -47,7 +47,8 @@ def synthetic(t: np.ndarray, seed: int) -> dict[str, np.ndarray]:
 
 
 def window_vector(ev: dict[str, np.ndarray], start: int, stop: int, n: int, seq: int) -> dict[str, Any]:
-    t, x, y, p = (ev[k][start:stop] for k in "txyp")
+    t, x, y = (ev[k][start:stop] for k in "txy")
+    p = ev["p"][start:stop] if "p" in ev else None
     message = encode_window(t, x, y, p, seq)
     return {
         "seq": seq,
@@ -67,15 +68,30 @@ def window_vector(ev: dict[str, np.ndarray], start: int, stop: int, n: int, seq:
     }
 
 
-def case(name: str, about: str, ev: dict[str, np.ndarray], n: int) -> dict[str, Any]:
+def case(
+    name: str,
+    about: str,
+    ev: dict[str, np.ndarray],
+    n: int,
+    *,
+    first_seq: int = 0,
+    schedules: list[list[int]] | None = None,
+) -> dict[str, Any]:
+    """A stream and its windows. `first_seq`: the windower's first number. `schedules`: explicit
+    chunk sizes to push the stream in as well (0: an empty chunk), each summing to the stream's length.
+    A stream without "p" in its events is pushed without polarities."""
     bounds = cut_windows(len(ev["t"]), n)
+    for plan in schedules or []:
+        assert sum(plan) == len(ev["t"]), (name, plan)
     return {
         "name": name,
         "about": about,
         "n": n,
+        "first_seq": first_seq,
         "chunks": CHUNKS,
-        "events": {k: ev[k].tolist() for k in "txyp"},
-        "windows": [window_vector(ev, a, b, n, i) for i, (a, b) in enumerate(bounds)],
+        "schedules": schedules or [],
+        "events": {k: v.tolist() for k, v in ev.items()},
+        "windows": [window_vector(ev, a, b, n, first_seq + i) for i, (a, b) in enumerate(bounds)],
         "tail": len(ev["t"]) - (int(bounds[-1, 1]) if len(bounds) else 0),
     }
 
@@ -113,6 +129,45 @@ def cases() -> list[dict[str, Any]]:
     big = 2**52 + np.arange(2 * n + 2) * 1000  # all eight bytes of t in use, still exact as a double
     out.append(case("large-timestamps", "2N+2 events near 2**52 us", synthetic(big, 3), n))
     out.append(case("n-1", "N = 1: windows of two events", ijrr("boxes_rotation", 0, 7), 1))
+    stream = ijrr("shapes_rotation", 0, 3 * n + 5)
+    out.append(
+        case(
+            "empty-chunks-and-burst",
+            "3N+5 real events: empty chunks, a tail of 5 pending, then one chunk that completes 3 windows",
+            stream,
+            n,
+            schedules=[[0, 5, 0, 0, 3 * n, 0], [0, 0, 0, 3 * n + 5], [n, 0, 1, 0, 2 * n + 4]],
+        )
+    )
+    no_p = {k: v for k, v in ijrr("poster_translation", 0, 2 * n + 3).items() if k != "p"}
+    out.append(case("no-polarity", "2N+3 real events pushed without polarities", no_p, n))
+    out.append(
+        case(
+            "first-seq",
+            "2N+2 real events, windows numbered from 41",
+            ijrr("boxes_rotation", 0, 2 * n + 2),
+            n,
+            first_seq=41,
+        )
+    )
+    across = np.concatenate([np.arange(n - 1) * 10, np.full(4, 500), 600 + np.arange(n + 2) * 10])
+    out.append(
+        case(
+            "equal-across-boundary",
+            "equal timestamps on both sides of the first window boundary (events N-1..N+2)",
+            synthetic(across, 4),
+            n,
+        )
+    )
+    huge = 200 * (n + 1) + 3
+    out.append(
+        case(
+            "huge-chunk",
+            f"{huge} real events: 200 windows from one push",
+            ijrr("dynamic_translation", 0, huge),
+            n,
+        )
+    )
     full = 1024
     out.append(
         case(
@@ -131,9 +186,64 @@ def sampling() -> list[dict[str, Any]]:
     return [{"m": m, "n": n, "indices": sample_indices(m, n).tolist()} for m, n in pairs]
 
 
+def refusals() -> list[dict[str, Any]]:
+    """Chunks every SDK's windower refuses, with the one message each must give (the input rules of
+    docs/CLIENTS.md). `chunks` are pushed in order; the last one is refused."""
+    ok = {"t": [1, 2, 3], "x": [0, 1, 2], "y": [0, 1, 2]}
+    safe = 2**53 - 1
+    rules = [
+        (
+            "fraction",
+            {**ok, "t": [1, 2.5, 3]},
+            "t: must hold integers in [-9007199254740991, 9007199254740991], got 2.5 at index 1",
+        ),
+        (
+            "beyond-2^53",
+            {**ok, "t": [1, 2, safe + 1]},
+            f"t: must hold integers in [-{safe}, {safe}], got {safe + 1} at index 2",
+        ),
+        ("x-negative", {**ok, "x": [0, -1, 2]}, "x: must hold integers in [0, 65535], got -1 at index 1"),
+        (
+            "y-too-big",
+            {**ok, "y": [0, 1, 65536]},
+            "y: must hold integers in [0, 65535], got 65536 at index 2",
+        ),
+        ("p-too-big", {**ok, "p": [0, 256, 1]}, "p: must hold integers in [0, 255], got 256 at index 1"),
+        ("lengths", {**ok, "x": [0, 1]}, "events: t, x, y (and p) need the same length, got t 3, x 2, y 3"),
+        (
+            "lengths-p",
+            {**ok, "p": [0, 1]},
+            "events: t, x, y (and p) need the same length, got t 3, x 3, y 3, p 2",
+        ),
+    ]
+    out = [{"name": name, "n": 4, "chunks": [chunk], "error": error} for name, chunk, error in rules]
+    with_p = {**ok, "p": [0, 1, 1]}
+    out.append(
+        {
+            "name": "p-then-none",
+            "n": 4,
+            "chunks": [with_p, ok],
+            "error": "p: this stream's first chunk came with polarities; every chunk must do the same",
+        }
+    )
+    out.append(
+        {
+            "name": "none-then-p",
+            "n": 4,
+            "chunks": [ok, with_p],
+            "error": "p: this stream's first chunk came without polarities; every chunk must do the same",
+        }
+    )
+    return out
+
+
 def generate(out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
-    files = {"windows.json": {"cases": cases()}, "sampling.json": {"cases": sampling()}}
+    files = {
+        "windows.json": {"cases": cases()},
+        "sampling.json": {"cases": sampling()},
+        "refusals.json": {"cases": refusals()},
+    }
     written = []
     for name, content in files.items():
         path = out / name

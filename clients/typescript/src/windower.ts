@@ -113,10 +113,12 @@ function slice(w: Window, a: number, b: number, seq: number): Window {
   return { t: w.t.slice(a, b), x: w.x.slice(a, b), y: w.y.slice(a, b), p: w.p?.slice(a, b), seq };
 }
 
+// The input rules of every SDK (docs/CLIENTS.md, clients/vectors/refusals.json): integer values in
+// these ranges; t stops at 2^53 - 1 us (285 years), where JavaScript's numbers stop being exact.
 function checked(name: string, values: ArrayLike<number>, min: number, max: number): void {
   for (let i = 0; i < values.length; i++) {
     const v = values[i];
-    if (!Number.isSafeInteger(v) || v < min || v > max) {
+    if (!Number.isInteger(v) || v < min || v > max) {
       throw new RangeError(`${name}: must hold integers in [${min}, ${max}], got ${v} at index ${i}`);
     }
   }
@@ -127,9 +129,11 @@ function columns(e: Events): Omit<Window, "seq"> {
   checked("x", e.x, 0, 0xffff);
   checked("y", e.y, 0, 0xffff);
   if (e.p !== undefined) checked("p", e.p, 0, 0xff);
-  const lengths = [e.t.length, e.x.length, e.y.length, ...(e.p ? [e.p.length] : [])];
-  if (lengths.some((l) => l !== e.t.length)) {
-    throw new RangeError(`events: t, x, y (and p) need the same length, got ${lengths.join(", ")}`);
+  const lengths: [string, number][] = [["t", e.t.length], ["x", e.x.length], ["y", e.y.length]];
+  if (e.p) lengths.push(["p", e.p.length]);
+  if (lengths.some(([, l]) => l !== e.t.length)) {
+    const got = lengths.map(([k, l]) => `${k} ${l}`).join(", ");
+    throw new RangeError(`events: t, x, y (and p) need the same length, got ${got}`);
   }
   return {
     t: Float64Array.from(e.t),

@@ -7,8 +7,10 @@ export const VECTORS = path.join(__dirname, "..", "..", "..", "vectors");
 export interface Case {
   name: string;
   n: number;
+  first_seq: number;
   chunks: (number | "all")[];
-  events: { t: number[]; x: number[]; y: number[]; p: number[] };
+  schedules: number[][]; // explicit chunk sizes (0: an empty chunk)
+  events: { t: number[]; x: number[]; y: number[]; p?: number[] }; // no p: pushed without polarities
   windows: {
     seq: number;
     start: number;
@@ -20,13 +22,23 @@ export interface Case {
   tail: number;
 }
 
-export function pushInChunks(windower: Windower, events: Case["events"], chunk: number | "all"): Window[] {
+/** Push the stream in chunks of one size ("all": one push), or of the sizes listed (0: empty). */
+export function pushInChunks(windower: Windower, events: Case["events"], chunk: number | "all" | number[]): Window[] {
   const total = events.t.length;
-  const size = chunk === "all" ? Math.max(total, 1) : chunk;
+  let sizes: number[];
+  if (Array.isArray(chunk)) sizes = chunk;
+  else {
+    const size = chunk === "all" ? Math.max(total, 1) : chunk;
+    sizes = [];
+    for (let a = 0; a < total || (a === 0 && total === 0); a += size) sizes.push(Math.min(size, total - a));
+  }
   const out: Window[] = [];
-  for (let a = 0; a < total || (a === 0 && total === 0); a += size) {
-    const part = (k: "t" | "x" | "y" | "p") => events[k].slice(a, a + size);
-    out.push(...windower.push({ t: part("t"), x: part("x"), y: part("y"), p: part("p") }));
+  let a = 0;
+  for (const size of sizes) {
+    const part = (k: "t" | "x" | "y") => events[k].slice(a, a + size);
+    const p = events.p?.slice(a, a + size);
+    out.push(...windower.push({ t: part("t"), x: part("x"), y: part("y"), ...(p ? { p } : {}) }));
+    a += size;
   }
   return out;
 }

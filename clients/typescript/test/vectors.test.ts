@@ -13,8 +13,8 @@ const hex = (a: Uint8Array) => Buffer.from(a).toString("hex");
 
 for (const c of load("windows.json") as Case[]) {
   test(`windower matches the vectors: ${c.name}`, () => {
-    for (const chunk of c.chunks) {
-      const windower = new Windower(c.n);
+    for (const chunk of [...c.chunks, ...c.schedules]) {
+      const windower = new Windower(c.n, c.first_seq);
       const windows = pushInChunks(windower, c.events, chunk);
       assert.equal(windows.length, c.windows.length, `chunks of ${chunk}`);
       assert.equal(windower.pending, c.tail);
@@ -38,10 +38,20 @@ test("sampling matches the vectors", () => {
   }
 });
 
+for (const c of load("refusals.json") as { name: string; n: number; chunks: any[]; error: string }[]) {
+  test(`windower refuses what the vectors refuse: ${c.name}`, () => {
+    const w = new Windower(c.n);
+    const chunks = [...c.chunks];
+    const refused = chunks.pop();
+    for (const chunk of chunks) w.push(chunk);
+    assert.throws(() => w.push(refused), { name: "RangeError", message: c.error });
+  });
+}
+
 test("windower refuses bad chunks with the field and the rule", () => {
   const w = new Windower(4);
   assert.throws(() => w.push({ t: [1, 2, 3], x: [0, 0], y: [0, 0, 0] }), {
-    message: "events: t, x, y (and p) need the same length, got 3, 2, 3",
+    message: "events: t, x, y (and p) need the same length, got t 3, x 2, y 3",
   });
   assert.throws(() => w.push({ t: [0.5], x: [0], y: [0] }), /^RangeError: t: must hold integers .* got 0.5 at index 0$/);
   assert.throws(() => w.push({ t: [1], x: [70000], y: [0] }), { message: "x: must hold integers in [0, 65535], got 70000 at index 0" });

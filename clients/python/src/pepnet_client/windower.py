@@ -136,6 +136,13 @@ def sample_indices(m: int, n: int) -> npt.NDArray[np.int64]:
     return (np.arange(n, dtype=np.int64) * m) // n
 
 
+# The input rules of every SDK (docs/CLIENTS.md, clients/vectors/refusals.json): integer values in
+# these ranges, of any numeric type (a float array of whole microseconds is fine; seconds are not).
+# t stops at 2^53 - 1 us (285 years), where JavaScript's numbers stop being exact.
+MAX_T = 2**53 - 1
+RANGES = {"t": (-MAX_T, MAX_T), "x": (0, 0xFFFF), "y": (0, 0xFFFF), "p": (0, 0xFF)}
+
+
 def _columns(
     t: npt.ArrayLike, x: npt.ArrayLike, y: npt.ArrayLike, p: npt.ArrayLike | None
 ) -> dict[str, np.ndarray]:
@@ -146,11 +153,19 @@ def _columns(
         a = np.asarray(values)
         if a.ndim != 1:
             raise ValueError(f"{name}: must be a one-dimensional array, got shape {a.shape}")
-        if a.size and a.dtype.kind not in "iu":
-            raise ValueError(f"{name}: must hold integers (t in microseconds), got {a.dtype}")
-        info = np.iinfo(DTYPES[name])
-        if a.size and (a.min() < info.min or a.max() > info.max):
-            raise ValueError(f"{name}: values must fit in {DTYPES[name].name}, got {a.min()}..{a.max()}")
+        lo, hi = RANGES[name]
+        if a.size and a.dtype.kind not in "iuf":
+            raise ValueError(f"{name}: must hold integers in [{lo}, {hi}], got {a.dtype} values")
+        if a.size:
+            if a.dtype.kind == "f":
+                bad = ~np.isfinite(a) | (a != np.floor(a)) | (a < lo) | (a > hi)
+            else:
+                bad = (a < lo) | (a > hi)
+            if bad.any():
+                i = int(np.argmax(bad))
+                v = a[i].item()
+                shown = int(v) if isinstance(v, float) and v.is_integer() else v
+                raise ValueError(f"{name}: must hold integers in [{lo}, {hi}], got {shown} at index {i}")
         out[name] = a.astype(DTYPES[name].newbyteorder("="))
     if len({len(a) for a in out.values()}) > 1:
         lengths = ", ".join(f"{k} {len(v)}" for k, v in out.items())
