@@ -4,6 +4,7 @@ the source tree."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import zipfile
@@ -41,6 +42,11 @@ def test_reader_gives_the_servers_microseconds_on_every_fixture():
 )
 def test_micros_rounds_half_up_like_decimal(text):
     assert micros(text) == int((Decimal(text) * 1_000_000).to_integral_value(rounding="ROUND_HALF_UP"))
+
+
+def test_micros_match_the_shared_vectors():
+    cases = json.loads((CLIENTS / "vectors" / "reader.json").read_text())["cases"]
+    assert [micros(c["text"]) for c in cases] == [c["us"] for c in cases]
 
 
 def test_reader_names_file_and_line(tmp_path):

@@ -23,7 +23,7 @@ def _generator():
 
 def test_committed_vectors_match_the_reference(tmp_path):
     fresh = _generator().generate(tmp_path)
-    assert sorted(p.name for p in fresh) == ["refusals.json", "sampling.json", "windows.json"]
+    assert sorted(p.name for p in fresh) == ["reader.json", "refusals.json", "sampling.json", "windows.json"]
     for path in fresh:
         assert path.read_bytes() == (VECTORS / path.name).read_bytes(), (
             f"clients/vectors/{path.name} is stale: run `python clients/vectors/generate.py` and commit it"
@@ -54,3 +54,5 @@ def test_vectors_cover_the_edge_cases():
     assert len(cases["huge-chunk"]["windows"]) == 200
     refusals = {c["name"] for c in json.loads((VECTORS / "refusals.json").read_text())["cases"]}
     assert {"fraction", "beyond-2^53", "lengths", "p-then-none", "none-then-p"} <= refusals
+    times = json.loads((VECTORS / "reader.json").read_text())["cases"]
+    assert sum(int(float(c["text"]) * 1e6) != c["us"] for c in times) > 10  # the float shortcut fails here

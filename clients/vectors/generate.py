@@ -237,12 +237,37 @@ def refusals() -> list[dict[str, Any]]:
     return out
 
 
+def reader() -> list[dict[str, Any]]:
+    """Seconds as written in events.txt files and the microseconds the reference reader makes of them
+    (decimal digits rounded half up: pepnet.model.data.ijrr). The float shortcut int(t * 1e6) is
+    1 us off on many of these."""
+    from pepnet.model.data.ijrr import _micros
+
+    texts = [
+        "0",
+        "0.0000005",
+        "0.0000004999",
+        "1.9999995",
+        "12",
+        "43.499029000",
+        "43.499039001",
+        "0.1",
+        "0.7",
+    ]
+    for folder in sorted(IJRR.iterdir()):
+        if (folder / "events.txt").is_file():
+            with (folder / "events.txt").open() as f:
+                texts += [next(f).split()[0] for _ in range(40)]
+    return [{"text": text, "us": _micros(Path("events.txt"), 0, text)} for text in texts]
+
+
 def generate(out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     files = {
         "windows.json": {"cases": cases()},
         "sampling.json": {"cases": sampling()},
         "refusals.json": {"cases": refusals()},
+        "reader.json": {"cases": reader()},
     }
     written = []
     for name, content in files.items():

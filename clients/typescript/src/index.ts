@@ -12,3 +12,5 @@ export { StreamSession, retryable } from "./session";
 export type { Answer, Backoff, Policy, StreamOptions, StreamStats } from "./session";
 export { LocalPoseModel, pepnetMetadata } from "./local";
 export type { LocalOptions } from "./local";
+export { micros, readEvents, tumLine } from "./files";
+export type { EventChunk } from "./files";

@@ -4,7 +4,7 @@ import { test } from "node:test";
 import * as assert from "node:assert/strict";
 import { readFileSync } from "node:fs";
 import * as path from "node:path";
-import { Windower, encodeWindow, relativePoints, sampleIndices, timestampUs } from "../src";
+import { Windower, encodeWindow, micros, readEvents, tumLine, relativePoints, sampleIndices, timestampUs, type EventChunk } from "../src";
 import { type Case, VECTORS, pushInChunks } from "./support";
 
 const load = (name: string) => JSON.parse(readFileSync(path.join(VECTORS, name), "utf8")).cases;
@@ -58,4 +58,25 @@ test("windower refuses bad chunks with the field and the rule", () => {
   w.push({ t: [1, 2], x: [0, 0], y: [0, 0], p: [1, 0] });
   assert.throws(() => w.push({ t: [3], x: [0], y: [0] }), /^RangeError: p: this stream's first chunk came with polarities/);
   assert.throws(() => new Windower(0), { message: "n: must be a positive integer, got 0" });
+});
+
+test("micros: the reader's exact microseconds, as the vectors give them", () => {
+  for (const c of load("reader.json") as { text: string; us: number }[]) assert.equal(micros(c.text), c.us, c.text);
+  assert.throws(() => micros("abc"), { message: 'not a number of seconds: "abc"' });
+});
+
+test("readEvents reads a fixture file in chunks with the reference's timestamps", async () => {
+  const file = path.join(VECTORS, "..", "..", "tests", "fixtures", "ijrr", "shapes_rotation", "events.txt");
+  const c = (load("windows.json") as Case[]).find((c) => c.name === "ijrr-1024")!;
+  const chunks: EventChunk[] = [];
+  for await (const chunk of readEvents(file, 1000)) chunks.push(chunk);
+  assert.ok(chunks.every((ch) => ch.t.length <= 1000));
+  const t = chunks.flatMap((ch) => ch.t);
+  assert.deepEqual(t.slice(0, c.events.t.length), c.events.t);
+  assert.deepEqual(chunks.flatMap((ch) => ch.x).slice(0, c.events.x.length), c.events.x);
+});
+
+test("tumLine writes seconds exactly from the microseconds", () => {
+  const pose = { seq: 0, timestampUs: 43_000_029, translation: [1, 2, 3.5], quaternion: [0, 0, 0, 1], euler: [0, 0, 0], computeUs: 0, queueUs: 0, batchSize: 1 } as const;
+  assert.equal(tumLine({ ...pose, translation: [1, 2, 3.5], quaternion: [0, 0, 0, 1], euler: [0, 0, 0] }), "43.000029 1 2 3.5 0 0 0 1");
 });
