@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv install lint typecheck test run bench proto clean clients-setup clients-test clients-python demo
+.PHONY: venv install lint mypy-tree typecheck test run bench proto clean clients-setup clients-test clients-python demo
 
 venv: $(BIN)/python
 $(BIN)/python:
@@ -21,8 +21,14 @@ lint: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-typecheck: install
-	$(BIN)/mypy pepnet model/config.py export/metadata.py server
+# mypy sees the installed layout through a tree of links (pyproject.toml says why), all of pepnet
+MYPY_TREE := .mypy_cache/pepnet-tree
+mypy-tree:
+	rm -rf $(MYPY_TREE) && mkdir -p $(MYPY_TREE)/pepnet
+	ln -s $(CURDIR)/pepnet/*.py $(MYPY_TREE)/pepnet/
+	for d in model export server; do ln -s $(CURDIR)/$$d $(MYPY_TREE)/pepnet/$$d; done
+typecheck: install mypy-tree
+	MYPYPATH=$(MYPY_TREE) $(BIN)/mypy -p pepnet
 	$(BIN)/mypy clients/python/src
 
 test: lint typecheck clients-setup

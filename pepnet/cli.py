@@ -4,7 +4,7 @@ so that `pepnet serve` starts without torch and `pepnet --help` is instant."""
 from __future__ import annotations
 
 import json
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -71,7 +71,7 @@ def train(
     from pepnet.model.train import TrainConfig, resume_config
     from pepnet.model.train import train as run
 
-    flags = {
+    flags: dict[str, Any] = {
         "sequences": sequences or None, "out": out, "model": model, "split": split, "epochs": epochs,
         "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay, "max_windows": max_windows,
         "seed": seed, "threads": threads, "device": device, "resume": resume,
@@ -208,7 +208,7 @@ def benchmark_report(
     """Side-by-side table of several evaluations, with each model's ratio to the first one."""
     from pepnet.model.evaluate import comparison_table
 
-    text = comparison_table(runs)
+    text = comparison_table([*runs])
     if out:
         from pathlib import Path
 
@@ -277,7 +277,7 @@ def serve(
     from pepnet.server.runner import serve as run_server
     from pepnet.server.settings import ServerSettings
 
-    flags = {
+    flags: dict[str, Any] = {
         "model": model,
         "host": host,
         "http_port": http_port,

@@ -46,7 +46,7 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
         self.streams = 0  # StreamPoses calls open
 
     async def _start(self, method: str, context: grpc.aio.ServicerContext) -> Call:
-        metadata = dict(context.invocation_metadata() or ())
+        metadata = {k: v for k, v in context.invocation_metadata() or () if isinstance(v, str)}
         call = self.engine.core.start("grpc", method, metadata.get("x-request-id"))
         await context.send_initial_metadata((("x-request-id", call.request_id),))
         return call
