@@ -95,8 +95,8 @@ class PoseModel:
 
     def run(self, events: npt.NDArray[np.float32]) -> Poses:
         """events float32 [B, N, 3] -> the poses of the B windows."""
-        translation, quaternion, euler = self.session.run(list(OUTPUTS), {INPUT: events})
-        return Poses(translation, quaternion, euler)
+        out = dict(zip(OUTPUTS, self.session.run(list(OUTPUTS), {INPUT: events}), strict=True))
+        return Poses(out["translation"], out["quaternion"], out["euler"])  # by name, not by order
 
     def warm_up(self, max_batch: int) -> None:
         """Run the batch sizes the server will use first, so that the first client does not pay for it."""
