@@ -11,10 +11,21 @@
 See docs/CLIENTS.md.
 """
 
+from pepnet_client.aio import AsyncPoseClient
 from pepnet_client.client import PoseClient
 from pepnet_client.pose import Pose, PoseError
 from pepnet_client.session import Backoff, StreamSession, StreamStats
 from pepnet_client.windower import Window, Windower
 
-__all__ = ["Backoff", "Pose", "PoseClient", "PoseError", "StreamSession", "StreamStats", "Window", "Windower"]
+__all__ = [
+    "AsyncPoseClient",
+    "Backoff",
+    "Pose",
+    "PoseClient",
+    "PoseError",
+    "StreamSession",
+    "StreamStats",
+    "Window",
+    "Windower",
+]
 __version__ = "0.1.0"
