@@ -33,11 +33,14 @@ def predict(
     """Predicted poses [W, 6] (translation m, Euler rad: de-standardised) and the window indices [W]."""
     was_training = network.training
     network.eval()
+    from pepnet.model.train import network_samples
+
     key = networks.input_key(network)
     preds, indices = [], []
     try:
         for item in DataLoader(dataset, batch_size):
-            preds.append(network(item[key].to(device)).cpu().double().numpy())
+            pred = network(item[key].to(device), *network_samples(item, torch.device(device)))
+            preds.append(pred.cpu().double().numpy())
             indices.append(item["index"].numpy())
     finally:
         network.train(was_training)
@@ -77,7 +80,7 @@ def evaluate(
     device: str = "cpu",
 ) -> dict:
     """Score a checkpoint on its test windows; `sequences` replaces the recorded paths (same order)."""
-    from pepnet.model.train import TrainConfig, prepare_sequences, window_dataset
+    from pepnet.model.train import TrainConfig, attach_samples, prepare_sequences, window_dataset
 
     ckpt = load_checkpoint(checkpoint)
     summary = ckpt.data_summary
@@ -87,6 +90,7 @@ def evaluate(
     cfg = TrainConfig(
         sequences=list(sequences or recorded),
         split=summary.get("split", "random"),
+        windows=summary.get("windows", "stream"),  # checkpoints from before pose windows used stream
         test_fraction=summary.get("test_fraction", 0.3),
         val_fraction=summary.get("val_fraction", 0.1),
         max_windows=summary.get("max_windows"),
@@ -95,6 +99,7 @@ def evaluate(
     )
     network = networks.from_checkpoint(ckpt).to(device)
     splits = prepare_sequences(cfg)
+    attach_samples(network, splits)
     per_sequence, results = {}, {}
     for s in splits:
         pred, idx = predict(

@@ -10,14 +10,20 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+LOSSES = ("norm", "mse")
+
 
 class PoseLoss(nn.Module):
-    def __init__(self, alpha: float = 0.5, beta: float = 0.5):
+    """kind "norm": the paper's loss; "mse": the squared norms, as the authors' later code trains."""
+
+    def __init__(self, alpha: float = 0.5, beta: float = 0.5, kind: str = "norm"):
         super().__init__()
-        self.alpha, self.beta = alpha, beta
+        if kind not in LOSSES:
+            raise ValueError(f"loss: must be one of {list(LOSSES)}, got {kind!r}")
+        self.alpha, self.beta, self.power = alpha, beta, 1 if kind == "norm" else 2
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """pred, target [B, 6] (translation 3, Euler 3, standardised) -> scalar, mean over the batch."""
-        translation = torch.linalg.vector_norm(pred[:, :3] - target[:, :3], dim=-1)  # [B]
-        rotation = torch.linalg.vector_norm(pred[:, 3:] - target[:, 3:], dim=-1)  # [B]
+        translation = torch.linalg.vector_norm(pred[:, :3] - target[:, :3], dim=-1) ** self.power  # [B]
+        rotation = torch.linalg.vector_norm(pred[:, 3:] - target[:, 3:], dim=-1) ** self.power  # [B]
         return (self.alpha * translation + self.beta * rotation).mean()

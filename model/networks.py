@@ -19,13 +19,20 @@ from pepnet.model.config import VARIANTS, PEPNetConfig
 from pepnet.model.pepnet import PEPNet
 
 BASELINE = "baseline"
-MODELS = (*VARIANTS, BASELINE)
+# The frame baselines by name: the compact CNN, and the same CNN at half the channels and a
+# narrow head, which lands on PEPNet-tiny's parameter count (64,742 against 64,736): the
+# paper's efficiency claim is per parameter.
+BASELINES = {
+    BASELINE: BaselineConfig(),
+    "baseline-tiny": BaselineConfig(name="posenet-baseline-tiny", channels=(8, 16, 32, 32), head_width=32),
+}
+MODELS = (*VARIANTS, *BASELINES)
 
 
 def create(model: str, sensor: tuple[int, int], num_points: int) -> nn.Module:
-    """A fresh network by name: a PEPNet variant or the frame baseline, for this sensor and N."""
-    if model == BASELINE:
-        return PoseCNN(BaselineConfig(sensor=sensor, num_points=num_points))
+    """A fresh network by name: a PEPNet variant or a frame baseline, for this sensor and N."""
+    if model in BASELINES:
+        return PoseCNN(replace(BASELINES[model], sensor=sensor, num_points=num_points))
     if model not in VARIANTS:
         raise ValueError(f"model: must be one of {list(MODELS)}, got {model!r}")
     return PEPNet(replace(VARIANTS[model], sensor=sensor, num_points=num_points))

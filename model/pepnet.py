@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pepnet.model.config import PEPNetConfig
-from pepnet.model.sampling import gather_points, knn, nested_centroids
+from pepnet.model.sampling import Samples, gather_points, sample_stages
 
 
 class LinearBN(nn.Module):
@@ -42,7 +42,8 @@ class ResidualBlock(nn.Module):
         self.expand = LinearBN(hidden, d)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(x + self.expand(F.relu(self.reduce(x))))
+        # In place where autograd allows it: these tensors are the largest of a training step.
+        return (x + self.expand(F.relu(self.reduce(x), inplace=True))).relu_()
 
 
 class GeometricAffine(nn.Module):
@@ -57,7 +58,7 @@ class GeometricAffine(nn.Module):
         b, _, k, _ = grouped.shape  # grouped [B, S, K, C], centre [B, S, C]
         offsets = grouped - centre.unsqueeze(2)
         std = offsets.reshape(b, -1).std(dim=-1).reshape(b, 1, 1, 1)  # one std per sample
-        offsets = self.alpha * offsets / (std + 1e-5) + self.beta
+        offsets = torch.addcmul(self.beta, offsets, self.alpha / (std + 1e-5))  # one pass over the groups
         return torch.cat([offsets, centre.unsqueeze(2).expand(-1, -1, k, -1)], dim=-1)  # [B, S, K, 2C]
 
 
@@ -68,9 +69,13 @@ class AttentionPool(nn.Module):
         super().__init__()
         self.score = nn.Linear(d, 1)
 
-    def forward(self, x: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-        weights = torch.softmax(self.score(x), dim=dim)  # same shape as x, last axis 1
-        return (weights * x).sum(dim=dim), weights.squeeze(-1)
+    def forward(self, x: torch.Tensor, dim: int = -2) -> tuple[torch.Tensor, torch.Tensor]:
+        """x [..., L, D] pooled over L (dim: the second-to-last axis) -> [..., D] and weights [..., L]."""
+        if dim % x.dim() != x.dim() - 2:
+            raise ValueError(f"dim: attention pools the second-to-last axis, got {dim} for {x.dim()} axes")
+        weights = torch.softmax(self.score(x), dim=-2)  # [..., L, 1]
+        # A batched [1, L] x [L, D] product: no [..., L, D] temporary for weights * x.
+        return (weights.transpose(-1, -2) @ x).squeeze(-2), weights.squeeze(-1)
 
 
 class Stage(nn.Module):
@@ -102,7 +107,7 @@ class Stage(nn.Module):
         if self.transfer is not None:
             x = F.relu(self.transfer(x))  # [B, S, K, D]
         x = self.local(x)
-        x, _ = self.pool(x, dim=2)  # [B, S, D]
+        x, _ = self.pool(x)  # [B, S, D]
         return self.glob(x)
 
 
@@ -127,36 +132,26 @@ class PEPNet(nn.Module):
             nn.Linear(c.head_width, 6),
         )
 
-    def sample(self, points: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """points [B, N, 3] -> per stage (centroids [B, S], neighbours [B, S, K]).
+    def sample(self, points: torch.Tensor) -> Samples:
+        """points [B, N, 3] -> per stage (centroids [B, S], neighbours [B, S, K]), in time order."""
+        return sample_stages(points, self.config.centroids, self.config.k)
 
-        Both index the previous stage's points (stage 1: the N input points), in time order.
-        """
-        samples = []
-        xyz = points
-        for centre_idx in nested_centroids(points, self.config.centroids):  # one FPS for all stages
-            centre_xyz = gather_points(xyz, centre_idx)  # [B, S, 3]
-            samples.append((centre_idx, knn(centre_xyz, xyz, self.config.k)))
-            xyz = centre_xyz
-        return samples
-
-    def forward_sampled(
-        self, points: torch.Tensor, samples: list[tuple[torch.Tensor, torch.Tensor]]
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward_sampled(self, points: torch.Tensor, samples: Samples) -> tuple[torch.Tensor, torch.Tensor]:
         """The network on given sampling indices (from sample): pose [B, 6] and attention [B, S3]."""
         feats = points
         for stage, (centre_idx, neighbours) in zip(self.stages, samples, strict=True):
             feats = stage(feats, centre_idx, neighbours)  # [B, S, D]
         seq, _ = self.lstm(feats)  # [B, S3, 2H], in time order
-        pooled, attention = self.temporal(seq, dim=1)  # [B, 2H], [B, S3]
+        pooled, attention = self.temporal(seq)  # [B, 2H], [B, S3]
         return self.head(pooled), attention
 
     def forward_with_attention(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """points [B, N, 3] -> pose [B, 6] and the A-Bi-LSTM attention over the last stage's steps [B, S3]."""
         return self.forward_sampled(points, self.sample(points))
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        return self.forward_with_attention(points)[0]
+    def forward(self, points: torch.Tensor, samples: Samples | None = None) -> torch.Tensor:
+        """points [B, N, 3] -> pose [B, 6]; samples: the indices sample() would give, if known already."""
+        return self.forward_sampled(points, self.sample(points) if samples is None else samples)[0]
 
 
 def build(variant_or_config: str | PEPNetConfig) -> PEPNet:

@@ -92,3 +92,23 @@ def nested_centroids(xyz: torch.Tensor, counts: tuple[int, ...]) -> list[torch.T
         rank = sort.argsort(dim=1)  # [B, previous]: where order[:, i] sits in stage s-1's set
         stages.append(rank[:, :current].sort(dim=1).values)
     return stages
+
+
+Samples = list[tuple[torch.Tensor, torch.Tensor]]  # per stage: centroids [B, S], neighbours [B, S, K]
+
+
+def sample_stages(points: torch.Tensor, centroids: tuple[int, ...], k: int) -> Samples:
+    """points [B, N, 3] -> per stage (centroids [B, S], neighbours [B, S, K]), all indices ascending.
+
+    Each stage's indices point into the previous stage's points (stage 1: the N
+    input points). They depend on the coordinates only, never on the weights,
+    so a window sampled deterministically can compute them once and keep them
+    (model/data/samples.py).
+    """
+    samples = []
+    xyz = points
+    for centre_idx in nested_centroids(points, centroids):  # one FPS for all stages
+        centre_xyz = gather_points(xyz, centre_idx)  # [B, S, 3]
+        samples.append((centre_idx, knn(centre_xyz, xyz, k)))
+        xyz = centre_xyz
+    return samples

@@ -1,14 +1,20 @@
 """`pepnet train`: fit PEPNet (or the frame baseline) to event windows of one or more sequences.
 
 The run, step by step:
-1. every sequence is cut into windows (pepnet.events.cut_windows), optionally
-   thinned to `max_windows` evenly spaced ones, labelled, and split into
-   train / test (random or novel, SPEC section 2); a validation part is
-   carved out of the training part, never out of the test part;
+1. every sequence is cut into windows of N + 1 events (`windows`: "pose", one
+   per ground-truth pose as in the paper's protocol, or "stream", the
+   server's consecutive windows; model/data/windows.py), optionally thinned
+   to `max_windows` evenly spaced ones, labelled, and split into train / test
+   (random or novel, SPEC section 2); a validation part is carved out of the
+   training part, never out of the test part;
+   with `sampling = "fixed"` a window's N points are those of the
+   deterministic rule, and PEPNet's FPS / KNN indices are computed once per
+   window (model/data/samples.py); "random" draws N of the N + 1 events anew
+   each epoch and samples in every forward pass;
 2. targets are standardised with the training windows' mean and std, which
    the checkpoint keeps (LabelStats);
 3. Adam (lr 1e-3, weight decay 1e-4) with a cosine schedule over the epochs (per epoch)
-   minimises the paper's loss (model/loss.py);
+   minimises the paper's loss (model/loss.py), optionally under bf16 autocast (`amp`);
 4. after every epoch: validation, `last.pt`, and `best.pt` when the
    validation score (median translation m + median rotation rad, averaged
    over sequences, as the paper's Fig. 1 adds them) improved.
@@ -38,10 +44,11 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
-from pepnet.events import cut_windows
+from pepnet.files import write_bytes_atomic
 from pepnet.model import networks
 from pepnet.model.checkpoint import LabelStats, load_checkpoint, save_checkpoint
-from pepnet.model.loss import PoseLoss
+from pepnet.model.data.windows import WINDOW_KINDS
+from pepnet.model.loss import LOSSES, PoseLoss
 
 
 @dataclass
@@ -50,6 +57,10 @@ class TrainConfig:
     out: str = "runs/train"
     model: str = "pepnet-tiny"  # pepnet, pepnet-tiny or baseline
     split: str = "random"  # random or novel
+    windows: str = "pose"  # pose (one per ground-truth pose, the paper's protocol) or stream
+    sampling: str = "fixed"  # fixed (deterministic rule, sampling indices cached) or random (N of N + 1)
+    loss: str = "norm"  # norm (the paper's ||.||_2 terms) or mse (squared, as the authors' code)
+    amp: bool = False  # bf16 autocast for the forward pass (CPUs with AMX, recent GPUs)
     test_fraction: float = 0.3
     val_fraction: float = 0.1  # of the training windows
     max_windows: int | None = None  # per sequence, evenly spaced; None keeps all
@@ -69,8 +80,14 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.model not in networks.MODELS:
             raise ValueError(f"model: must be one of {list(networks.MODELS)}, got {self.model!r}")
-        if self.split not in ("random", "novel"):
-            raise ValueError(f"split: must be random or novel, got {self.split!r}")
+        for name, allowed in (
+            ("split", ("random", "novel")),
+            ("windows", WINDOW_KINDS),
+            ("sampling", ("fixed", "random")),
+            ("loss", LOSSES),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}: must be one of {list(allowed)}, got {getattr(self, name)!r}")
         if not 0 < self.test_fraction < 1 or not 0 < self.val_fraction < 1:
             raise ValueError("test_fraction and val_fraction: must lie strictly between 0 and 1")
         for name in ("epochs", "batch_size", "num_points"):
@@ -109,6 +126,7 @@ class SequenceSplit:
     train: np.ndarray
     val: np.ndarray
     test: np.ndarray
+    samples: list | None = None  # PEPNet's sampling indices of every window (model/data/samples.py)
 
     def summary(self) -> dict:
         return {
@@ -135,7 +153,7 @@ def prepare_sequences(cfg: TrainConfig) -> list[SequenceSplit]:
     true label and are left out before thinning and splitting.
     """
     from pepnet.model.data.ijrr import load_sequence
-    from pepnet.model.data.windows import carve_validation, label_windows, novel_split, random_split
+    from pepnet.model.data.windows import carve_validation, cut, label_windows, novel_split, random_split
 
     if not cfg.sequences:
         raise ValueError("sequences: give at least one sequence folder or zip")
@@ -144,7 +162,7 @@ def prepare_sequences(cfg: TrainConfig) -> list[SequenceSplit]:
         seq = load_sequence(path)
         if seq.trajectory is None:
             raise ValueError(f"sequence: {path} has no groundtruth.txt, so it cannot train or be evaluated")
-        bounds = cut_windows(len(seq.events), cfg.num_points)
+        bounds = cut(seq, cfg.num_points, cfg.windows)
         labels = label_windows(seq, bounds)  # all windows: the cached labels stay valid
         keep = np.flatnonzero(labels.valid)
         keep = keep[thin(len(keep), cfg.max_windows)]
@@ -201,17 +219,38 @@ class FrameDataset(Dataset):
 
 
 def window_dataset(
-    network: nn.Module, split: SequenceSplit, part: str, *, training: bool, seed: int
+    network: nn.Module, split: SequenceSplit, part: str, *, training: bool, seed: int, sampling: str = "fixed"
 ) -> Dataset:
-    """The windows of one part (train, val or test) of a sequence, in the form the network reads."""
+    """The windows of one part (train, val or test) of a sequence, in the form the network reads.
+
+    Training windows are drawn at random only with sampling="random"; the others use the
+    deterministic rule and, once `attach_samples` ran, carry their precomputed sampling indices.
+    """
     from pepnet.model.data.dataset import WindowDataset
 
+    random_sampling = training and sampling == "random"
     windows = WindowDataset(
-        split.sequence, split.bounds, split.labels, getattr(split, part), random_sampling=training, seed=seed
+        split.sequence,
+        split.bounds,
+        split.labels,
+        getattr(split, part),
+        random_sampling=random_sampling,
+        seed=seed,
+        samples=None if random_sampling else split.samples,
     )
     if networks.input_key(network) == "frames":
         return FrameDataset(windows, network.config)
     return windows
+
+
+def attach_samples(network: nn.Module, splits: list[SequenceSplit]) -> None:
+    """Compute (or load from the cache) PEPNet's sampling indices of every window of every split."""
+    from pepnet.model.data.samples import window_samples
+    from pepnet.model.pepnet import PEPNet
+
+    if isinstance(network, PEPNet):
+        for s in splits:
+            s.samples = window_samples(s.sequence, s.bounds, network.config)
 
 
 # ---------------------------------------------------------------- processes
@@ -267,7 +306,11 @@ def train(cfg: TrainConfig) -> nn.Module:
         sensor = splits[0].sequence.sensor
         seed_everything(cfg.seed)  # the same initial weights in every process
         network = networks.create(cfg.model, tuple(sensor), cfg.num_points).to(procs.device)
-        optimiser = torch.optim.Adam(network.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        attach_samples(network, splits)
+        # fused: one kernel per step for all parameters instead of a dozen per tensor
+        optimiser = torch.optim.Adam(
+            network.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True
+        )
         # Cosine in closed form of (epoch, epochs): a run resumed with more epochs follows the longer curve.
         scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimiser, lambda e: 0.5 * (1 + math.cos(math.pi * e / cfg.epochs))
@@ -283,7 +326,7 @@ def train(cfg: TrainConfig) -> nn.Module:
 
         train_set = ConcatDataset(
             [
-                window_dataset(network, s, "train", training=True, seed=cfg.seed + k)
+                window_dataset(network, s, "train", training=True, seed=cfg.seed + k, sampling=cfg.sampling)
                 for k, s in enumerate(splits)
             ]
         )
@@ -297,7 +340,7 @@ def train(cfg: TrainConfig) -> nn.Module:
         val_sets = {s.name: window_dataset(network, s, "val", training=False, seed=0) for s in splits}
         mean = torch.tensor(stats.mean, dtype=torch.float32, device=procs.device)
         std = torch.tensor(stats.std, dtype=torch.float32, device=procs.device)
-        loss_fn = PoseLoss(cfg.alpha, cfg.beta)
+        loss_fn = PoseLoss(cfg.alpha, cfg.beta, cfg.loss)
         key = networks.input_key(network)
         summary = _data_summary(cfg, splits, sensor)
         if procs.main:
@@ -315,7 +358,15 @@ def train(cfg: TrainConfig) -> nn.Module:
             torch.manual_seed(cfg.seed * 1000 + epoch)  # dropout: the same per epoch, resumed or not
             record = {"epoch": epoch, "lr": optimiser.param_groups[0]["lr"]}
             record |= _train_epoch(
-                model, loader, optimiser, loss_fn, key, (mean, std), procs, f"epoch {epoch}/{cfg.epochs}"
+                model,
+                loader,
+                optimiser,
+                loss_fn,
+                key,
+                (mean, std),
+                procs,
+                f"epoch {epoch}/{cfg.epochs}",
+                cfg.amp,
             )
             scheduler.step()
             if procs.main:
@@ -335,7 +386,7 @@ def train(cfg: TrainConfig) -> nn.Module:
                 save_checkpoint(out / "last.pt", ckpt)
                 if improved:
                     save_checkpoint(out / "best.pt", ckpt)
-                (out / "history.json").write_text(json.dumps(history, indent=2))
+                write_bytes_atomic(out / "history.json", json.dumps(history, indent=2).encode())
                 print(
                     f"epoch {epoch}: train loss {record['train_loss']:.4f} "
                     f"({record['windows_per_s']:.1f} windows/s), "
@@ -351,7 +402,9 @@ def train(cfg: TrainConfig) -> nn.Module:
             dist.destroy_process_group()
 
 
-def _train_epoch(model, loader, optimiser, loss_fn, key: str, standard, procs: Processes, desc: str) -> dict:
+def _train_epoch(
+    model, loader, optimiser, loss_fn, key: str, standard, procs: Processes, desc: str, amp: bool = False
+) -> dict:
     """One pass over this process's share of the training windows: its mean loss and the throughput."""
     mean, std = standard
     total, seen, t0 = 0.0, 0, time.perf_counter()
@@ -359,7 +412,9 @@ def _train_epoch(model, loader, optimiser, loss_fn, key: str, standard, procs: P
     for item in bar:
         x = item[key].to(procs.device)
         target = (item["target"].to(procs.device) - mean) / std
-        loss = loss_fn(model(x), target)
+        with torch.autocast(procs.device.type, dtype=torch.bfloat16, enabled=amp):
+            pred = model(x, *network_samples(item, procs.device))
+        loss = loss_fn(pred.float(), target)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
@@ -376,11 +431,19 @@ def _train_epoch(model, loader, optimiser, loss_fn, key: str, standard, procs: P
     }
 
 
+def network_samples(item: dict, device: torch.device) -> list:
+    """The extra forward argument of a batch: its precomputed sampling indices, if it has them."""
+    from pepnet.model.data.samples import as_samples
+
+    return [as_samples([t.to(device) for t in item["samples"]])] if "samples" in item else []
+
+
 def _data_summary(cfg: TrainConfig, splits: list[SequenceSplit], sensor) -> dict:
     """What the checkpoint was trained on: enough to re-derive its test windows (pepnet evaluate)."""
     return {
         "model": cfg.model,
         "split": cfg.split,
+        "windows": cfg.windows,
         "test_fraction": cfg.test_fraction,
         "val_fraction": cfg.val_fraction,
         "max_windows": cfg.max_windows,

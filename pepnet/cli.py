@@ -53,8 +53,18 @@ def train(
         str | None, typer.Option(help="TOML file of training settings; flags override it.")
     ] = None,
     out: Annotated[str | None, typer.Option(help="Run folder: last.pt, best.pt, history.json.")] = None,
-    model: Annotated[str | None, typer.Option(help="pepnet, pepnet-tiny or baseline (frame CNN).")] = None,
+    model: Annotated[
+        str | None, typer.Option(help="pepnet, pepnet-tiny, baseline or baseline-tiny (frame CNNs).")
+    ] = None,
     split: Annotated[str | None, typer.Option(help="random or novel.")] = None,
+    windows: Annotated[
+        str | None, typer.Option(help="pose (one per ground-truth pose) or stream (consecutive).")
+    ] = None,
+    sampling: Annotated[
+        str | None, typer.Option(help="fixed (deterministic, indices cached) or random (N of N + 1).")
+    ] = None,
+    loss: Annotated[str | None, typer.Option(help="norm (the paper's) or mse (the authors' code).")] = None,
+    amp: Annotated[bool | None, typer.Option("--amp/--no-amp", help="bf16 autocast.")] = None,
     epochs: Annotated[int | None, typer.Option()] = None,
     batch_size: Annotated[int | None, typer.Option(help="Windows per batch, per process.")] = None,
     lr: Annotated[float | None, typer.Option()] = None,
@@ -72,7 +82,8 @@ def train(
     from pepnet.model.train import train as run
 
     flags: dict[str, Any] = {
-        "sequences": sequences or None, "out": out, "model": model, "split": split, "epochs": epochs,
+        "sequences": sequences or None, "out": out, "model": model, "split": split, "windows": windows,
+        "sampling": sampling, "loss": loss, "amp": amp, "epochs": epochs,
         "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay, "max_windows": max_windows,
         "seed": seed, "threads": threads, "device": device, "resume": resume,
     }  # fmt: skip
@@ -198,6 +209,37 @@ def benchmark_bundle(
 
     for path in bundle(checkpoint, assets):
         console.print(f"{path} ({path.stat().st_size / 1e6:.2f} MB)")
+
+
+@benchmark_app.command("protocol")
+def benchmark_protocol(
+    benchmark: Annotated[str, typer.Argument(help="The folder `pepnet benchmark build` wrote.")],
+    models: Annotated[list[str], typer.Option("--model", help="A model to compare; repeat the flag.")],
+    out: Annotated[str, typer.Option(help="Run folder: <split>/<model>/<sequence>/.")] = "runs/protocol",
+    split: Annotated[str, typer.Option(help="random or novel.")] = "random",
+    epochs: Annotated[int, typer.Option()] = 20,
+    only: Annotated[list[str] | None, typer.Option(help="Only these sequences; repeat the flag.")] = None,
+    reference: Annotated[str, typer.Option(help="The model the ratios are taken to.")] = "baseline",
+    threads: Annotated[int | None, typer.Option(help="Torch threads.")] = None,
+    amp: Annotated[bool, typer.Option("--amp/--no-amp", help="bf16 autocast.")] = False,
+    loss: Annotated[str, typer.Option(help="norm (the paper's) or mse (the authors' code).")] = "norm",
+    sampling: Annotated[str, typer.Option(help="fixed (indices cached) or random (N of N + 1).")] = "fixed",
+    report_only: Annotated[bool, typer.Option(help="Only print the table of what is finished.")] = False,
+) -> None:
+    """The paper's protocol: one network per sequence and model, windows at every pose, references."""
+    from pathlib import Path
+
+    from pepnet.model import protocol
+
+    try:
+        if report_only:
+            result = protocol.report(Path(out) / split)
+        else:
+            options = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling}
+            result = protocol.run(benchmark, out, models, split, epochs, only, **options)
+        typer.echo(protocol.markdown(result, reference if reference in result else next(iter(result))))
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
 
 
 @benchmark_app.command("report")

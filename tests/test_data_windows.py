@@ -13,7 +13,7 @@ from pepnet.model.data import windows
 from pepnet.model.data.dataset import WindowDataset
 from pepnet.model.data.splits import carve_validation, novel_split, random_split
 from pepnet.model.data.types import Events, Sequence, Trajectory
-from pepnet.model.data.windows import make_windows
+from pepnet.model.data.windows import cut, make_windows, pose_windows
 
 OMEGA = np.array([0.0, 0.0, 2.5])  # rad/s about z: passes pi, so the Euler angle must be unwrapped
 VELOCITY = np.array([0.3, -0.1, 0.05])  # m/s
@@ -77,7 +77,7 @@ def test_labels_outside_the_ground_truth_are_flagged():
 def test_label_cache_is_keyed_by_sequence_and_n(tmp_path, monkeypatch):
     seq = analytic_sequence(tmp_path)
     _, first = make_windows(seq, 512)
-    assert (tmp_path / "labels-n512.npz.cache").is_file()
+    assert len(list(tmp_path.glob("labels-n512-*.npz.cache"))) == 1
     monkeypatch.setattr(
         windows, "_interpolate", lambda *a: (_ for _ in ()).throw(AssertionError("recomputed"))
     )
@@ -86,6 +86,27 @@ def test_label_cache_is_keyed_by_sequence_and_n(tmp_path, monkeypatch):
     seq.cache_key = "analytic-v2"  # the data changed: the cache must not be used
     with pytest.raises(AssertionError, match="recomputed"):
         make_windows(seq, 512)
+
+
+def test_pose_windows_end_at_each_pose():
+    seq = analytic_sequence()
+    n = 256
+    bounds = pose_windows(seq, n)
+    assert np.all(bounds[:, 1] - bounds[:, 0] == n + 1)
+    last_t = seq.events.t[bounds[:, 1] - 1]
+    poses = seq.trajectory.t[np.searchsorted(seq.trajectory.t, last_t)]  # the pose each window is for
+    assert np.all(last_t <= poses)
+    # the window's last event is the last one at or before its pose: the next event comes after it
+    after = bounds[:, 1] < len(seq.events)
+    assert np.all(seq.events.t[bounds[after, 1]] > poses[after])
+    assert len(np.unique(bounds[:, 1])) == len(bounds)  # one window per distinct last event
+    # every pose with enough events before it (and a new event since the previous pose) has one
+    stops = np.searchsorted(seq.events.t, seq.trajectory.t, side="right")
+    assert len(bounds) == len(np.unique(stops[stops >= n + 1]))
+    assert np.array_equal(cut(seq, n, "pose"), bounds)
+    assert np.array_equal(cut(seq, n, "stream"), cut_windows(len(seq.events), n))
+    with pytest.raises(ValueError, match="windows: must be one of"):
+        cut(seq, n, "frames")
 
 
 def test_splits():

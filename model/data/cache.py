@@ -33,6 +33,14 @@ def fingerprint(path: Path, *extra: object) -> str:
     return h.hexdigest()
 
 
+def digest(array: npt.NDArray) -> str:
+    """A key for an array's dtype, shape and bytes (window bounds, say)."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"{array.dtype}|{array.shape}".encode())
+    h.update(np.ascontiguousarray(array).tobytes())
+    return h.hexdigest()
+
+
 def combine(*keys: object) -> str:
     return hashlib.blake2b("|".join(map(str, keys)).encode(), digest_size=16).hexdigest()
 

@@ -30,11 +30,19 @@ class WindowDataset(Dataset):
         random_sampling: bool,
         seed: int = 0,
         n: int | None = None,
+        samples: list[npt.NDArray[np.int16]] | None = None,
     ) -> None:
         """indices: which windows (rows of bounds and labels) this dataset serves, in its order.
 
         n: points per window; by default N, the window size of the bounds minus one.
+        samples: the FPS / KNN indices of every row of bounds (model/data/samples.py); items
+        then carry them, so that the network skips sampling. Only for deterministic sampling.
         """
+        if samples is not None and random_sampling:
+            raise ValueError("samples: precomputed indices fit only deterministic sampling")
+        if samples is not None and any(len(a) != len(bounds) for a in samples):
+            raise ValueError("samples: need one entry per window of bounds")
+        self.samples = samples
         self.sequence = sequence
         self.bounds = np.asarray(bounds, dtype=np.int64)
         self.labels = labels
@@ -83,9 +91,13 @@ class WindowDataset(Dataset):
         keep = np.sort(rng.choice(len(ev), self.num_points, replace=False))  # time order kept
         return window_points(ev.t[keep], ev.x[keep], ev.y[keep], self.num_points, width, height)
 
-    def __getitem__(self, k: int) -> dict[str, torch.Tensor | int]:
-        return {
+    def __getitem__(self, k: int) -> dict:
+        row = self.window_index(k)
+        item: dict = {
             "points": torch.from_numpy(self.points(k)),
-            "target": torch.from_numpy(self._targets[self.window_index(k)].copy()),
-            "index": self.window_index(k),
+            "target": torch.from_numpy(self._targets[row].copy()),
+            "index": row,
         }
+        if self.samples is not None:
+            item["samples"] = [torch.from_numpy(a[row]) for a in self.samples]
+        return item

@@ -1,7 +1,13 @@
 """Windows of a sequence and their pose labels (SPEC section 2).
 
-The bounds come from `pepnet.events.cut_windows` (the one windowing rule: every
-window holds N + 1 events). A window's label is the pose at its last event:
+Two ways to cut a recorded sequence, both into windows of N + 1 events:
+- "stream": `pepnet.events.cut_windows`, consecutive and non-overlapping, the
+  rule the server and the SDKs apply to a live stream;
+- "pose": the paper's benchmark protocol, one window per ground-truth pose
+  (200 Hz in IJRR), made of the last N + 1 events at or before that pose, so
+  neighbouring windows overlap and every pose of the sequence is scored.
+Either way a window is a run of N + 1 events, so the service's rule (any such
+run, labelled at its last event) holds for both. A window's label is the pose at its last event:
 positions interpolated linearly and rotations by slerp between the ground-truth
 samples; the regression target's Euler angles ('xyz', extrinsic, as scipy's
 `as_euler('xyz')`) are unwrapped along the sequence so that they do not jump by
@@ -20,7 +26,19 @@ from pepnet.model.data import cache
 from pepnet.model.data.splits import carve_validation, novel_split, random_split
 from pepnet.model.data.types import Sequence
 
-__all__ = ["WindowLabels", "carve_validation", "label_windows", "make_windows", "novel_split", "random_split"]
+__all__ = [
+    "WINDOW_KINDS",
+    "WindowLabels",
+    "carve_validation",
+    "cut",
+    "label_windows",
+    "make_windows",
+    "novel_split",
+    "pose_windows",
+    "random_split",
+]
+
+WINDOW_KINDS = ("stream", "pose")
 
 
 @dataclass
@@ -40,6 +58,28 @@ class WindowLabels:
         return np.concatenate([self.translation, self.euler], axis=1).astype(np.float32)
 
 
+def pose_windows(sequence: Sequence, n: int) -> npt.NDArray[np.int64]:
+    """[W, 2] bounds of one window per ground-truth pose: the last n + 1 events at or before it.
+
+    Poses preceded by fewer than n + 1 events, or with no event since the
+    previous pose (nothing new to see), get no window.
+    """
+    if sequence.trajectory is None:
+        raise ValueError(f"sequence {sequence.name!r}: no ground truth to place pose windows at")
+    stops = np.searchsorted(sequence.events.t, sequence.trajectory.t, side="right")
+    stops = np.unique(stops[stops >= n + 1])  # one window per distinct last event
+    return np.stack([stops - (n + 1), stops], axis=1).astype(np.int64)
+
+
+def cut(sequence: Sequence, n: int, kind: str) -> npt.NDArray[np.int64]:
+    """The [W, 2] window bounds of a sequence, cut the given way ("stream" or "pose")."""
+    if kind == "stream":
+        return cut_windows(len(sequence.events), n)
+    if kind == "pose":
+        return pose_windows(sequence, n)
+    raise ValueError(f"windows: must be one of {WINDOW_KINDS}, got {kind!r}")
+
+
 def make_windows(sequence: Sequence, n: int) -> tuple[npt.NDArray[np.int64], WindowLabels]:
     """Bounds [W, 2] of the windows of N + 1 events and their labels."""
     bounds = cut_windows(len(sequence.events), n)
@@ -56,8 +96,8 @@ def label_windows(
     n = int(bounds[0, 1] - bounds[0, 0]) - 1 if len(bounds) else 0
     path = key = None
     if use_cache and sequence.cache_key is not None and sequence.cache_dir is not None:
-        key = cache.combine(sequence.cache_key, n, len(bounds), bounds[:1].tolist(), bounds[-1:].tolist())
-        path = sequence.cache_dir / f"labels-n{n}{cache.SUFFIX}"
+        key = cache.combine(sequence.cache_key, cache.digest(bounds))
+        path = sequence.cache_dir / f"labels-n{n}-{key[:8]}{cache.SUFFIX}"  # stream and pose windows apart
         if (hit := cache.load(path, key)) is not None:
             return WindowLabels(**hit)
     labels = _interpolate(sequence, bounds)
