@@ -208,3 +208,18 @@ def test_logs_stay_json_lines_when_clients_cancel_and_time_out():
     raw = [line for line in server.lines if set(line) == {"msg"}]  # what did not parse as JSON
     assert raw == []
     assert not [line for line in server.lines if "never retrieved" in json.dumps(line)]
+
+
+def test_serve_help_reads_every_default_from_the_settings():
+    import typer
+
+    from pepnet.cli import app
+    from pepnet.server.settings import ServerSettings
+
+    serve = typer.main.get_command(app).commands["serve"]  # type: ignore[attr-defined]
+    helps = {p.name: p.help for p in serve.params}
+    flags = {"threads": "intra_op_threads"}
+    for flag in ("host", "http_port", "grpc_port", "max_batch", "max_queue_delay_us", "threads", "log_level"):
+        name = flags.get(flag, flag)
+        field = ServerSettings.model_fields[name]
+        assert helps[flag] == f"{field.description} (default: {field.default}; PEPNET_{name.upper()})"
