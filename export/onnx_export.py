@@ -104,9 +104,9 @@ def _network_graph(ckpt: Checkpoint, model: PEPNet) -> onnx.ModelProto:
 
 def build_model(ckpt: Checkpoint, *, debug_indices: bool = False) -> onnx.ModelProto:
     """The whole graph: events [B, N, 3] -> translation, euler, quaternion (and the indices if debug)."""
-    cfg = ckpt.config
+    cfg = ckpt.pepnet_config
     try:
-        model = ckpt.build_model().eval()
+        model = ckpt.build_pepnet().eval()
     except RuntimeError as err:
         raise ExportError(f"checkpoint: its weights do not fit variant {cfg.name!r} ({err})") from None
     net = _network_graph(ckpt, model)
@@ -188,7 +188,7 @@ def git_commit() -> str:
 
 
 def metadata(ckpt: Checkpoint, commit: str | None) -> ModelMetadata:
-    cfg = ckpt.config
+    cfg = ckpt.pepnet_config
     return ModelMetadata(
         variant=cfg.name,
         sensor_width=cfg.sensor[0],

@@ -97,7 +97,7 @@ def evaluate(
         num_points=ckpt.config.num_points,
         seed=summary.get("seed", 0),
     )
-    network = networks.from_checkpoint(ckpt).to(device)
+    network = ckpt.build_model().to(device)
     splits = prepare_sequences(cfg)
     attach_samples(network, splits)
     per_sequence, results = {}, {}

@@ -1,10 +1,7 @@
-"""The networks `pepnet train` can fit, and how each is stored in the one checkpoint format.
+"""The networks `pepnet train` can fit, by name, and their checkpoints.
 
-A PEPNet checkpoint is the plain format of model/checkpoint.py. A baseline
-checkpoint is the same file; its `config` records only the windows it was
-trained on (N and the sensor) and `extra["baseline"]` holds the CNN's
-BaselineConfig, so that every tool loads both with weights_only=True and
-`from_checkpoint` builds the right network.
+Both kinds are stored in the one format of model/checkpoint.py, which records
+which network a file holds and that network's own config.
 """
 
 from __future__ import annotations
@@ -15,7 +12,7 @@ from torch import nn
 
 from pepnet.model.baseline import BaselineConfig, PoseCNN
 from pepnet.model.checkpoint import Checkpoint, LabelStats
-from pepnet.model.config import VARIANTS, PEPNetConfig
+from pepnet.model.config import VARIANTS
 from pepnet.model.pepnet import PEPNet
 
 BASELINE = "baseline"
@@ -46,22 +43,7 @@ def input_key(network: nn.Module) -> str:
 def to_checkpoint(
     network: nn.Module, label_stats: LabelStats, data_summary: dict, extra: dict | None = None
 ) -> Checkpoint:
-    extra = dict(extra or {})
-    if isinstance(network, PoseCNN):
-        c = network.config
-        config = PEPNetConfig(name=c.name, sensor=c.sensor, num_points=c.num_points)
-        extra[BASELINE] = c.to_dict()
-    elif isinstance(network, PEPNet):
-        config = network.config
-    else:
+    if not isinstance(network, PoseCNN | PEPNet):
         raise TypeError(f"network: cannot store a {type(network).__name__}")
     state = {k: v.detach().cpu().clone() for k, v in network.state_dict().items()}
-    return Checkpoint(config, state, label_stats, data_summary, extra)
-
-
-def from_checkpoint(ckpt: Checkpoint) -> nn.Module:
-    if BASELINE in ckpt.extra:
-        network: nn.Module = PoseCNN(BaselineConfig.from_dict(ckpt.extra[BASELINE]))
-        network.load_state_dict(ckpt.state_dict)
-        return network
-    return ckpt.build_model()
+    return Checkpoint(network.config, state, label_stats, data_summary, dict(extra or {}))

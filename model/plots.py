@@ -77,3 +77,23 @@ def attention(network, dataset: Dataset, path: str | Path, title: str = "", wind
     ax.legend(fontsize=8, ncol=3)
     ax.set_title(title)
     _save(fig, Path(path))
+
+
+def learning_curves(histories: dict[str, list[dict]], path: str | Path, title: str = "") -> None:
+    """Per model, the training loss and the validation medians epoch by epoch (history.json records)."""
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), layout="constrained")
+    panels = (
+        ("train_loss", "training loss (standardised)"),
+        ("median_translation_m", "validation median translation (m)"),
+        ("median_rotation_deg", "validation median rotation (deg)"),
+    )
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        for model, history in histories.items():
+            ax.plot([r["epoch"] for r in history], [r[key] for r in history], marker=".", label=model)
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(label)
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize="small")
+    fig.suptitle(title)
+    _save(fig, Path(path))

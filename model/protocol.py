@@ -119,6 +119,21 @@ def report(root: str | Path) -> dict:
     }
 
 
+def curves(root: str | Path, out: str | Path) -> list[Path]:
+    """One learning-curve figure per sequence (every model's history.json under root = OUT/<split>)."""
+    from pepnet.model.plots import learning_curves
+
+    root, out = Path(root), Path(out)
+    by_sequence: dict[str, dict[str, list[dict]]] = {}
+    for history in sorted(root.glob("*/*/history.json")):  # <model>/<sequence>/history.json
+        by_sequence.setdefault(history.parts[-2], {})[history.parts[-3]] = json.loads(history.read_text())
+    paths = []
+    for sequence, histories in sorted(by_sequence.items()):
+        paths.append(out / f"curves_{sequence}.png")
+        learning_curves(histories, paths[-1], title=f"{sequence}, {root.name} split")
+    return paths
+
+
 def markdown(result: dict, reference: str, order: list[str] | None = None) -> str:
     """Per-sequence medians of every model, the mean of the medians and each mean's ratio to reference."""
     models = order or sorted(result, key=lambda m: (m in REFERENCES, m))

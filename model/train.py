@@ -289,117 +289,153 @@ def seed_everything(seed: int) -> None:
 # ---------------------------------------------------------------- training
 
 
+@dataclass
+class Run:
+    """What a training run holds from epoch to epoch."""
+
+    cfg: TrainConfig
+    procs: Processes
+    splits: list[SequenceSplit]
+    stats: LabelStats
+    network: nn.Module  # the network itself, whose weights the checkpoints hold
+    model: nn.Module  # what the steps call: the network, or its DistributedDataParallel wrapper
+    optimiser: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    train_set: ConcatDataset
+    sampler: DistributedSampler
+    loader: DataLoader
+    val_sets: dict[str, Dataset]
+    start: int = 1
+    best: float = float("inf")
+    history: list[dict] = field(default_factory=list)
+
+
 def train(cfg: TrainConfig) -> nn.Module:
     """Run the training described by cfg; returns the trained network (the last epoch's weights).
 
     The checkpoints are in cfg.out: last.pt after every epoch, best.pt for the best validation score.
     """
-    from pepnet.model.evaluate import validate
-
     procs = start_processes(cfg.device)
     try:
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        out = Path(cfg.out)
-        splits = prepare_sequences(cfg)
-        stats = label_stats(splits)
-        sensor = splits[0].sequence.sensor
-        seed_everything(cfg.seed)  # the same initial weights in every process
-        network = networks.create(cfg.model, tuple(sensor), cfg.num_points).to(procs.device)
-        attach_samples(network, splits)
-        # fused: one kernel per step for all parameters instead of a dozen per tensor
-        optimiser = torch.optim.Adam(
-            network.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True
-        )
-        # Cosine in closed form of (epoch, epochs): a run resumed with more epochs follows the longer curve.
-        scheduler = torch.optim.lr_scheduler.LambdaLR(
-            optimiser, lambda e: 0.5 * (1 + math.cos(math.pi * e / cfg.epochs))
-        )
-        start, best, history = 1, float("inf"), []
-        if cfg.resume:
-            start, best, history = _resume(cfg.resume, network, optimiser, scheduler, stats)
-        model: nn.Module = network
-        if procs.world > 1:
-            model = DistributedDataParallel(
-                network, device_ids=[procs.device] if procs.device.type == "cuda" else None
-            )
-
-        train_set = ConcatDataset(
-            [
-                window_dataset(network, s, "train", training=True, seed=cfg.seed + k, sampling=cfg.sampling)
-                for k, s in enumerate(splits)
-            ]
-        )
-        sampler = DistributedSampler(train_set, procs.world, procs.rank, shuffle=True, seed=cfg.seed)
-        batch = min(cfg.batch_size, len(sampler))
-        if batch < 2:
-            raise ValueError(
-                f"sequences: {len(train_set)} training windows are too few for {procs.world} processes"
-            )
-        loader = DataLoader(train_set, batch, sampler=sampler, drop_last=True, num_workers=cfg.num_workers)
-        val_sets = {s.name: window_dataset(network, s, "val", training=False, seed=0) for s in splits}
-        mean = torch.tensor(stats.mean, dtype=torch.float32, device=procs.device)
-        std = torch.tensor(stats.std, dtype=torch.float32, device=procs.device)
-        loss_fn = PoseLoss(cfg.alpha, cfg.beta, cfg.loss)
-        key = networks.input_key(network)
-        summary = _data_summary(cfg, splits, sensor)
-        if procs.main:
-            out.mkdir(parents=True, exist_ok=True)
-            print(
-                f"train: {len(train_set)} windows, {sum(len(s.val) for s in splits)} validation, "
-                f"{procs.world} process(es) on {procs.device}, model {cfg.model}",
-                flush=True,
-            )
-
-        for epoch in range(start, cfg.epochs + 1):
-            sampler.set_epoch(epoch)
-            for part in train_set.datasets:
-                part.set_epoch(epoch)  # fresh random draws of N events, reproducible
-            torch.manual_seed(cfg.seed * 1000 + epoch)  # dropout: the same per epoch, resumed or not
-            record = {"epoch": epoch, "lr": optimiser.param_groups[0]["lr"]}
-            record |= _train_epoch(
-                model,
-                loader,
-                optimiser,
-                loss_fn,
-                key,
-                (mean, std),
-                procs,
-                f"epoch {epoch}/{cfg.epochs}",
-                cfg.amp,
-            )
-            scheduler.step()
+        run = set_up(cfg, procs)
+        for epoch in range(run.start, cfg.epochs + 1):
+            record = fit_epoch(run, epoch)
             if procs.main:
-                val = validate(network, val_sets, splits, stats, cfg.batch_size, procs.device)
-                history.append(record | val)
-                improved = val["score"] < best
-                best = min(best, val["score"])
-                extra = {
-                    "epoch": epoch,
-                    "optimizer": optimiser.state_dict(),
-                    "scheduler": scheduler.state_dict(),
-                    "best_score": best,
-                    "history": history,
-                    "train_config": asdict(cfg),
-                }
-                ckpt = networks.to_checkpoint(network, stats, summary, extra)
-                save_checkpoint(out / "last.pt", ckpt)
-                if improved:
-                    save_checkpoint(out / "best.pt", ckpt)
-                write_bytes_atomic(out / "history.json", json.dumps(history, indent=2).encode())
-                print(
-                    f"epoch {epoch}: train loss {record['train_loss']:.4f} "
-                    f"({record['windows_per_s']:.1f} windows/s), "
-                    f"val {val['median_translation_m']:.4f} m {val['median_rotation_deg']:.2f} deg"
-                    f"{' (best)' if improved else ''}",
-                    flush=True,
-                )
+                end_epoch(run, record)
             if procs.world > 1:
                 dist.barrier()
-        return network
+        return run.network
     finally:
         if procs.world > 1:
             dist.destroy_process_group()
+
+
+def set_up(cfg: TrainConfig, procs: Processes) -> Run:
+    """Windows and their parts, the network, its optimiser and schedule (resumed if asked), the loaders."""
+    splits = prepare_sequences(cfg)
+    stats = label_stats(splits)
+    seed_everything(cfg.seed)  # the same initial weights in every process
+    network = networks.create(cfg.model, tuple(splits[0].sequence.sensor), cfg.num_points).to(procs.device)
+    attach_samples(network, splits)
+    # fused: one kernel per step for all parameters instead of a dozen per tensor
+    optimiser = torch.optim.Adam(network.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    # Cosine in closed form of (epoch, epochs): a run resumed with more epochs follows the longer curve.
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lambda e: 0.5 * (1 + math.cos(math.pi * e / cfg.epochs))
+    )
+    start, best, history = 1, float("inf"), []
+    if cfg.resume:
+        start, best, history = _resume(cfg.resume, network, optimiser, scheduler, stats)
+    model: nn.Module = network
+    if procs.world > 1:
+        model = DistributedDataParallel(
+            network, device_ids=[procs.device] if procs.device.type == "cuda" else None
+        )
+    train_set = ConcatDataset(
+        [
+            window_dataset(network, s, "train", training=True, seed=cfg.seed + k, sampling=cfg.sampling)
+            for k, s in enumerate(splits)
+        ]
+    )
+    sampler = DistributedSampler(train_set, procs.world, procs.rank, shuffle=True, seed=cfg.seed)
+    batch = min(cfg.batch_size, len(sampler))
+    if batch < 2:
+        raise ValueError(
+            f"sequences: {len(train_set)} training windows are too few for {procs.world} processes"
+        )
+    loader = DataLoader(train_set, batch, sampler=sampler, drop_last=True, num_workers=cfg.num_workers)
+    val_sets = {s.name: window_dataset(network, s, "val", training=False, seed=0) for s in splits}
+    if procs.main:
+        Path(cfg.out).mkdir(parents=True, exist_ok=True)
+        print(
+            f"train: {len(train_set)} windows, {sum(len(s.val) for s in splits)} validation, "
+            f"{procs.world} process(es) on {procs.device}, model {cfg.model}",
+            flush=True,
+        )
+    return Run(
+        cfg, procs, splits, stats, network, model, optimiser, scheduler, train_set, sampler, loader, val_sets,
+        start, best, history,
+    )  # fmt: skip
+
+
+def fit_epoch(run: Run, epoch: int) -> dict:
+    """One pass over this process's share of the training windows, then the schedule's step."""
+    cfg = run.cfg
+    run.sampler.set_epoch(epoch)
+    for part in run.train_set.datasets:
+        part.set_epoch(epoch)  # fresh random draws of N events, reproducible
+    torch.manual_seed(cfg.seed * 1000 + epoch)  # dropout: the same per epoch, resumed or not
+    device = run.procs.device
+    mean = torch.tensor(run.stats.mean, dtype=torch.float32, device=device)
+    std = torch.tensor(run.stats.std, dtype=torch.float32, device=device)
+    record = {"epoch": epoch, "lr": run.optimiser.param_groups[0]["lr"]}
+    record |= _train_epoch(
+        run.model,
+        run.loader,
+        run.optimiser,
+        PoseLoss(cfg.alpha, cfg.beta, cfg.loss),
+        networks.input_key(run.network),
+        (mean, std),
+        run.procs,
+        f"epoch {epoch}/{cfg.epochs}",
+        cfg.amp,
+    )
+    run.scheduler.step()
+    return record
+
+
+def end_epoch(run: Run, record: dict) -> None:
+    """Validate, keep the history, write last.pt (and best.pt when validation improved), report."""
+    from pepnet.model.evaluate import validate
+
+    cfg, out = run.cfg, Path(run.cfg.out)
+    val = validate(run.network, run.val_sets, run.splits, run.stats, cfg.batch_size, run.procs.device)
+    run.history.append(record | val)
+    improved = val["score"] < run.best
+    run.best = min(run.best, val["score"])
+    extra = {
+        "epoch": record["epoch"],
+        "optimizer": run.optimiser.state_dict(),
+        "scheduler": run.scheduler.state_dict(),
+        "best_score": run.best,
+        "history": run.history,
+        "train_config": asdict(cfg),
+    }
+    summary = _data_summary(cfg, run.splits, run.splits[0].sequence.sensor)
+    ckpt = networks.to_checkpoint(run.network, run.stats, summary, extra)
+    save_checkpoint(out / "last.pt", ckpt)
+    if improved:
+        save_checkpoint(out / "best.pt", ckpt)
+    write_bytes_atomic(out / "history.json", json.dumps(run.history, indent=2).encode())
+    print(
+        f"epoch {record['epoch']}: train loss {record['train_loss']:.4f} "
+        f"({record['windows_per_s']:.1f} windows/s), "
+        f"val {val['median_translation_m']:.4f} m {val['median_rotation_deg']:.2f} deg"
+        f"{' (best)' if improved else ''}",
+        flush=True,
+    )
 
 
 def _train_epoch(

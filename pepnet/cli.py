@@ -225,6 +225,7 @@ def benchmark_protocol(
     loss: Annotated[str, typer.Option(help="norm (the paper's) or mse (the authors' code).")] = "norm",
     sampling: Annotated[str, typer.Option(help="fixed (indices cached) or random (N of N + 1).")] = "fixed",
     report_only: Annotated[bool, typer.Option(help="Only print the table of what is finished.")] = False,
+    plots: Annotated[str | None, typer.Option(help="Write learning curves per sequence here.")] = None,
 ) -> None:
     """The paper's protocol: one network per sequence and model, windows at every pose, references."""
     from pathlib import Path
@@ -238,6 +239,9 @@ def benchmark_protocol(
             options = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling}
             result = protocol.run(benchmark, out, models, split, epochs, only, **options)
         typer.echo(protocol.markdown(result, reference if reference in result else next(iter(result))))
+        if plots:
+            for path in protocol.curves(Path(out) / split, plots):
+                console.print(str(path))
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
 

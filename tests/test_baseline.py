@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from support import load_ijrr_slice
 
+from pepnet.export import export_onnx
 from pepnet.model import networks
 from pepnet.model.baseline import BaselineConfig, PoseCNN, event_frame
-from pepnet.model.checkpoint import LabelStats, load_checkpoint, save_checkpoint
+from pepnet.model.checkpoint import CheckpointError, LabelStats, load_checkpoint, save_checkpoint
 
 
 def test_event_frame_counts_events_per_cell_and_polarity() -> None:
@@ -49,7 +51,7 @@ def test_baseline_checkpoint_round_trip_with_weights_only(tmp_path) -> None:
     stats = LabelStats(mean=[0.0] * 6, std=[1.0] * 6)
     save_checkpoint(tmp_path / "b.pt", networks.to_checkpoint(net, stats, {"split": "random"}, {"epoch": 3}))
     ckpt = load_checkpoint(tmp_path / "b.pt")
-    again = networks.from_checkpoint(ckpt).eval()
+    again = ckpt.build_model().eval()
     assert isinstance(again, PoseCNN) and networks.input_key(again) == "frames"
     assert again.config == net.config and ckpt.extra["epoch"] == 3
     frames = torch.rand(3, 2, 90, 120)
@@ -61,7 +63,30 @@ def test_pepnet_checkpoint_round_trip(tmp_path) -> None:
     assert net.config.sensor == (346, 260) and net.config.num_points == 512
     stats = LabelStats(mean=[1.0] * 6, std=[2.0] * 6)
     save_checkpoint(tmp_path / "p.pt", networks.to_checkpoint(net, stats, {}))
-    again = networks.from_checkpoint(load_checkpoint(tmp_path / "p.pt")).eval()
+    again = load_checkpoint(tmp_path / "p.pt").build_model().eval()
     assert networks.input_key(again) == "points"
     points = torch.rand(2, 512, 3).sort(dim=1).values
     torch.testing.assert_close(again(points), net(points), rtol=0, atol=0)
+
+
+def test_a_checkpoint_names_its_network_and_holds_that_networks_own_config(tmp_path) -> None:
+    # A baseline on windows smaller than PEPNet's 512 centroids: its config is its own, not a PEPNet's.
+    net = networks.create("baseline-tiny", (240, 180), 256).eval()
+    stats = LabelStats(mean=[0.0] * 6, std=[1.0] * 6)
+    save_checkpoint(tmp_path / "b.pt", networks.to_checkpoint(net, stats, {}))
+    ckpt = load_checkpoint(tmp_path / "b.pt")
+    assert ckpt.network == "baseline" and ckpt.config == net.config and ckpt.config.num_points == 256
+    assert isinstance(ckpt.build_model(), PoseCNN)
+    with pytest.raises(CheckpointError, match="holds the frame baseline"):
+        ckpt.build_pepnet()
+    with pytest.raises(CheckpointError, match="holds the frame baseline"):
+        export_onnx(ckpt, tmp_path / "b.onnx")
+
+    # A file written before the "network" key (config a PEPNet stand-in, the CNN's in extra) still loads.
+    payload = torch.load(tmp_path / "b.pt", weights_only=True)
+    legacy = {k: v for k, v in payload.items() if k != "network"}
+    legacy["config"] = {"name": "posenet-baseline", "sensor": [240, 180], "num_points": 1024}
+    legacy["extra"] = {"baseline": payload["config"], "epoch": 1}
+    torch.save(legacy, tmp_path / "old.pt")
+    old = load_checkpoint(tmp_path / "old.pt")
+    assert old.network == "baseline" and old.config == net.config and old.extra == {"epoch": 1}

@@ -15,7 +15,6 @@ from typer.testing import CliRunner
 
 from pepnet.cli import app
 from pepnet.events import window_points
-from pepnet.model import networks
 from pepnet.model.checkpoint import load_checkpoint
 from pepnet.model.evaluate import comparison_table, evaluate
 from pepnet.model.train import TrainConfig, prepare_sequences, train
@@ -33,7 +32,7 @@ def test_metrics_match_an_independent_recomputation(checkpoint: Path, tmp_path: 
     report = evaluate(checkpoint, tmp_path, plots=False)
     ckpt = load_checkpoint(checkpoint)
     (s,) = prepare_sequences(TrainConfig(sequences=[str(tiny_sequence())], max_windows=48))
-    network = networks.from_checkpoint(ckpt).eval()
+    network = ckpt.build_model().eval()
     ev = s.sequence.events
     points = np.stack(
         [window_points(ev.t[a:b], ev.x[a:b], ev.y[a:b], 1024, 240, 180) for a, b in s.bounds[s.test]]

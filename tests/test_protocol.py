@@ -118,5 +118,8 @@ def test_protocol_trains_one_network_per_sequence_and_model_and_resumes(tmp_path
     table = protocol.markdown(result, "baseline-tiny")
     assert "| shapes_6dof |" in table and "ratio to baseline-tiny | 1.00x | 1.00x" in table
 
+    (figure,) = protocol.curves(out / "random", tmp_path / "plots")
+    assert figure.name == "curves_shapes_6dof.png" and figure.stat().st_size > 10_000
+
     monkeypatch.setattr("pepnet.model.train.train", lambda cfg: pytest.fail("trained again"))
     assert protocol.run(bench, out, ["baseline-tiny", "pepnet-tiny"], "random", 1, **options) == result

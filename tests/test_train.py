@@ -106,7 +106,7 @@ def test_config_file_errors_and_flag_precedence(tmp_path: Path) -> None:
     assert cfg.epochs == 7 and cfg.split == "novel"
     with pytest.raises(ValueError, match="model: must be one of"):
         TrainConfig(model="resnet")
-    with pytest.raises(ValueError, match="split: must be random or novel"):
+    with pytest.raises(ValueError, match="split: must be one of"):
         TrainConfig(split="temporal")
 
 
