@@ -15,10 +15,9 @@ import logging
 from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import grpc
-from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
@@ -26,12 +25,12 @@ from pepnet.server import kserve, wire
 from pepnet.server.batcher import Result
 from pepnet.server.core import Call, PortError, ServeError, unauthenticated
 from pepnet.server.engine import Engine, State, wait_all
+from pepnet.server.grpc_calls import Malformed, lenient, refuse_malformed, start, unary
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 from pepnet.server.proto_gen import pose_service_pb2_grpc as pb_grpc
 from pepnet.server.validation import require_model
 
 log = logging.getLogger("pepnet.server")
-Reply = TypeVar("Reply")
 SERVICE = pb.DESCRIPTOR.services_by_name["PoseService"].full_name
 HEALTH_METHODS = {
     "/grpc.health.v1.Health/Check",
@@ -45,36 +44,13 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
         self.engine = engine
         self.streams = 0  # StreamPoses calls open
 
-    async def _start(self, method: str, context: grpc.aio.ServicerContext) -> Call:
-        metadata = {k: v for k, v in context.invocation_metadata() or () if isinstance(v, str)}
-        call = self.engine.core.start("grpc", method, metadata.get("x-request-id"))
-        await context.send_initial_metadata((("x-request-id", call.request_id),))
-        return call
-
-    async def _unary(
-        self, method: str, context: grpc.aio.ServicerContext, work: Callable[[Call], Awaitable[Reply]]
-    ) -> Reply:
-        call = await self._start(method, context)
-        try:
-            reply = await work(call)
-        except asyncio.CancelledError:
-            call.finish("CANCELLED")
-            raise
-        except Exception as exc:
-            err = call.fail(exc)
-            call.finish(err.grpc_status.name)
-            await context.abort(err.grpc_status, err.message, err.trailers())
-        call.finish("OK")
-        return reply
-
     async def Predict(
         self, request: pb.PredictRequest, context: grpc.aio.ServicerContext
     ) -> pb.PredictResponse:
         engine = self.engine
 
         async def work(call: Call) -> pb.PredictResponse:
-            if isinstance(request, Malformed):
-                raise ServeError("malformed", request.message, "message")
+            refuse_malformed(request)
             with engine.budget.holding(request.ByteSize()):
                 require_model(request.model, engine.settings.model_name)
                 windows = wire.windows_from_request(request, engine.limits)
@@ -82,22 +58,21 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
             call.windows = len(windows)
             return wire.predict_response(windows, results, engine.settings.model_name)
 
-        return await self._unary("Predict", context, work)
+        return await unary(engine.core, "Predict", context, work)
 
     async def GetModelInfo(
         self, request: pb.GetModelInfoRequest, context: grpc.aio.ServicerContext
     ) -> pb.ModelInfo:
         async def work(call: Call) -> pb.ModelInfo:
-            if isinstance(request, Malformed):
-                raise ServeError("malformed", request.message, "message")
+            refuse_malformed(request)
             return pb.ModelInfo(**self.engine.info())
 
-        return await self._unary("GetModelInfo", context, work)
+        return await unary(self.engine.core, "GetModelInfo", context, work)
 
     async def StreamPoses(
         self, request_iterator: AsyncIterator[pb.StreamPosesRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.StreamPosesResponse]:
-        call = await self._start("StreamPoses", context)
+        call = await start(self.engine.core, "StreamPoses", context)
         s, m = self.engine.settings, self.engine.metrics
         if self.streams >= s.grpc_max_streams:
             err = call.fail(
@@ -277,14 +252,6 @@ class _Stream:
         self.pending.clear()
 
 
-class Malformed:
-    """What a message that does not parse becomes, so that the handler answers INVALID_ARGUMENT
-    naming the message (gRPC itself would answer INTERNAL)."""
-
-    def __init__(self, type_name: str, error: Exception):
-        self.message = f"message: not a serialized {type_name} ({error})"
-
-
 def pose_handlers(servicer: PoseServicer) -> grpc.GenericRpcHandler:
     """PoseService's method handlers, built from its descriptor, with lenient request parsing."""
     kinds = {
@@ -293,19 +260,11 @@ def pose_handlers(servicer: PoseServicer) -> grpc.GenericRpcHandler:
     }
     handlers = {}
     for method in pb.DESCRIPTOR.services_by_name["PoseService"].methods:
-        request_type = getattr(pb, method.input_type.name)
         response_type = getattr(pb, method.output_type.name)
-
-        def parse(raw: bytes, request_type: Any = request_type) -> Any:
-            try:
-                return request_type.FromString(raw)
-            except DecodeError as err:
-                return Malformed(request_type.DESCRIPTOR.full_name, err)
-
         make = kinds[(method.client_streaming, method.server_streaming)]
         handlers[method.name] = make(
             getattr(servicer, method.name),
-            request_deserializer=parse,
+            request_deserializer=lenient(getattr(pb, method.input_type.name)),
             response_serializer=response_type.SerializeToString,
         )
     return grpc.method_handlers_generic_handler(SERVICE, handlers)

@@ -16,35 +16,25 @@ gives reflection one pool with them and the default pool's services.
 
 from __future__ import annotations
 
-import asyncio
 import math
-from collections.abc import Awaitable, Callable
-from typing import Any, TypeVar
+from typing import Any
 
 import grpc
 import numpy as np
 import numpy.typing as npt
 from google.protobuf import descriptor_pb2, descriptor_pool
-from google.protobuf.message import DecodeError
 
 from pepnet import __version__
 from pepnet.server import kserve_predict_v2_pb2 as kpb
 from pepnet.server.core import Call, ServeError, invalid
 from pepnet.server.engine import Engine, State, wait_all
+from pepnet.server.grpc_calls import lenient, refuse_malformed, unary
 from pepnet.server.model import INPUT, OUTPUTS
 from pepnet.server.validation import Limits, check_count, check_points, require_model
 
 SERVICE = kpb.DESCRIPTOR.services_by_name["GRPCInferenceService"].full_name  # inference.GRPCInferenceService
 VERSION = "1"  # the one version of the served model (as over REST)
 HEALTH_METHODS = {f"/{SERVICE}/{m}" for m in ("ServerLive", "ServerReady", "ModelReady")}
-Reply = TypeVar("Reply")
-
-
-class _Malformed:
-    """A message that does not parse; its handler answers INVALID_ARGUMENT naming the message."""
-
-    def __init__(self, type_name: str, error: Exception):
-        self.message = f"message: not a serialized {type_name} ({error})"
 
 
 def parse_infer(request: kpb.ModelInferRequest, limits: Limits) -> tuple[npt.NDArray[np.float32], bool]:
@@ -113,24 +103,6 @@ class KServeServicer:
         self.engine = engine
         self.name = engine.settings.model_name
 
-    async def _unary(
-        self, method: str, context: grpc.aio.ServicerContext, work: Callable[[Call], Awaitable[Reply]]
-    ) -> Reply:
-        metadata = {k: v for k, v in context.invocation_metadata() or () if isinstance(v, str)}
-        call = self.engine.core.start("grpc", method, metadata.get("x-request-id"))
-        await context.send_initial_metadata((("x-request-id", call.request_id),))
-        try:
-            reply = await work(call)
-        except asyncio.CancelledError:
-            call.finish("CANCELLED")
-            raise
-        except Exception as exc:
-            err = call.fail(exc)
-            call.finish(err.grpc_status.name)
-            await context.abort(err.grpc_status, err.message, err.trailers())
-        call.finish("OK")
-        return reply
-
     def _model(self, name: str, version: str) -> None:
         require_model(name or None, self.name)
         if not name:
@@ -149,21 +121,21 @@ class KServeServicer:
         async def work(call: Call) -> kpb.ServerLiveResponse:
             return kpb.ServerLiveResponse(live=True)
 
-        return await self._unary("ServerLive", context, work)
+        return await unary(self.engine.core, "ServerLive", context, work)
 
     async def ServerReady(self, request: Any, context: grpc.aio.ServicerContext) -> kpb.ServerReadyResponse:
         async def work(call: Call) -> kpb.ServerReadyResponse:
             return kpb.ServerReadyResponse(ready=self._ready())
 
-        return await self._unary("ServerReady", context, work)
+        return await unary(self.engine.core, "ServerReady", context, work)
 
     async def ModelReady(self, request: Any, context: grpc.aio.ServicerContext) -> kpb.ModelReadyResponse:
         async def work(call: Call) -> kpb.ModelReadyResponse:
-            _refuse_malformed(request)
+            refuse_malformed(request)
             self._model(request.name, request.version)
             return kpb.ModelReadyResponse(ready=self._ready())
 
-        return await self._unary("ModelReady", context, work)
+        return await unary(self.engine.core, "ModelReady", context, work)
 
     async def ServerMetadata(
         self, request: Any, context: grpc.aio.ServicerContext
@@ -171,13 +143,13 @@ class KServeServicer:
         async def work(call: Call) -> kpb.ServerMetadataResponse:
             return kpb.ServerMetadataResponse(name="pepnet", version=__version__, extensions=[])
 
-        return await self._unary("ServerMetadata", context, work)
+        return await unary(self.engine.core, "ServerMetadata", context, work)
 
     async def ModelMetadata(
         self, request: Any, context: grpc.aio.ServicerContext
     ) -> kpb.ModelMetadataResponse:
         async def work(call: Call) -> kpb.ModelMetadataResponse:
-            _refuse_malformed(request)
+            refuse_malformed(request)
             self._model(request.name, request.version)
             tensor = kpb.ModelMetadataResponse.TensorMetadata
             n = self.engine.limits.num_points
@@ -189,13 +161,13 @@ class KServeServicer:
                 outputs=[tensor(name=k, datatype="FP32", shape=[-1, w]) for k, w in OUTPUTS.items()],
             )
 
-        return await self._unary("ModelMetadata", context, work)
+        return await unary(self.engine.core, "ModelMetadata", context, work)
 
     async def ModelInfer(self, request: Any, context: grpc.aio.ServicerContext) -> kpb.ModelInferResponse:
         engine = self.engine
 
         async def work(call: Call) -> kpb.ModelInferResponse:
-            _refuse_malformed(request)
+            refuse_malformed(request)
             size = request.ByteSize()
             with engine.budget.holding(size):
                 self._model(request.model_name, request.model_version)
@@ -210,12 +182,7 @@ class KServeServicer:
             }
             return infer_response(request, self.name, outputs, raw)
 
-        return await self._unary("ModelInfer", context, work)
-
-
-def _refuse_malformed(request: Any) -> None:
-    if isinstance(request, _Malformed):
-        raise ServeError("malformed", request.message, "message")
+        return await unary(self.engine.core, "ModelInfer", context, work)
 
 
 def handlers(engine: Engine) -> grpc.GenericRpcHandler:
@@ -223,18 +190,10 @@ def handlers(engine: Engine) -> grpc.GenericRpcHandler:
     servicer = KServeServicer(engine)
     methods = {}
     for method in kpb.DESCRIPTOR.services_by_name["GRPCInferenceService"].methods:
-        request_type = getattr(kpb, method.input_type.name)
         response_type = getattr(kpb, method.output_type.name)
-
-        def parse(raw: bytes, request_type: Any = request_type) -> Any:
-            try:
-                return request_type.FromString(raw)
-            except DecodeError as err:
-                return _Malformed(request_type.DESCRIPTOR.full_name, err)
-
         methods[method.name] = grpc.unary_unary_rpc_method_handler(
             getattr(servicer, method.name),
-            request_deserializer=parse,
+            request_deserializer=lenient(getattr(kpb, method.input_type.name)),
             response_serializer=response_type.SerializeToString,
         )
     return grpc.method_handlers_generic_handler(SERVICE, methods)

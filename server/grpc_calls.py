@@ -1,0 +1,77 @@
+"""What every gRPC service of the server (pepnet.v1.PoseService, KServe's GRPCInferenceService)
+shares around the core: starting a call from its metadata, a unary call with the core's catch-all
+and status mapping, and lenient request parsing.
+
+    async def Predict(self, request, context):
+        async def work(call: Call) -> pb.PredictResponse:
+            refuse_malformed(request)
+            ...
+        return await unary(engine.core, "Predict", context, work)
+
+    grpc.unary_unary_rpc_method_handler(method, request_deserializer=lenient(pb.PredictRequest), ...)
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Awaitable, Callable
+from typing import Any, TypeVar
+
+import grpc
+from google.protobuf.message import DecodeError
+
+from pepnet.server.core import Call, Core, ServeError
+
+Reply = TypeVar("Reply")
+
+
+async def start(core: Core, method: str, context: grpc.aio.ServicerContext) -> Call:
+    """The core's call for this RPC, its request id sent back in the initial metadata."""
+    metadata = {k: v for k, v in context.invocation_metadata() or () if isinstance(v, str)}
+    call = core.start("grpc", method, metadata.get("x-request-id"))
+    await context.send_initial_metadata((("x-request-id", call.request_id),))
+    return call
+
+
+async def unary(
+    core: Core, method: str, context: grpc.aio.ServicerContext, work: Callable[[Call], Awaitable[Reply]]
+) -> Reply:
+    """Run `work` as one call: a ServeError or any other exception ends it with its status, its
+    message and the reason (and field) in the trailers; every outcome is counted and logged."""
+    call = await start(core, method, context)
+    try:
+        reply = await work(call)
+    except asyncio.CancelledError:
+        call.finish("CANCELLED")
+        raise
+    except Exception as exc:
+        err = call.fail(exc)
+        call.finish(err.grpc_status.name)
+        await context.abort(err.grpc_status, err.message, err.trailers())
+    call.finish("OK")
+    return reply
+
+
+class Malformed:
+    """What a message that does not parse becomes, so that the handler answers INVALID_ARGUMENT
+    naming the message (gRPC itself would answer INTERNAL)."""
+
+    def __init__(self, type_name: str, error: Exception):
+        self.message = f"message: not a serialized {type_name} ({error})"
+
+
+def lenient(request_type: Any) -> Callable[[bytes], Any]:
+    """A request deserializer that turns a message that does not parse into a Malformed."""
+
+    def parse(raw: bytes) -> Any:
+        try:
+            return request_type.FromString(raw)
+        except DecodeError as err:
+            return Malformed(request_type.DESCRIPTOR.full_name, err)
+
+    return parse
+
+
+def refuse_malformed(request: object) -> None:
+    if isinstance(request, Malformed):
+        raise ServeError("malformed", request.message, "message")
