@@ -258,7 +258,9 @@ def benchmark_report(
     if out:
         from pathlib import Path
 
-        Path(out).write_text(text)
+        from pepnet.files import write_bytes_atomic
+
+        write_bytes_atomic(Path(out), text.encode())
     typer.echo(text)
 
 
