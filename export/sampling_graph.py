@@ -78,22 +78,80 @@ class GraphBuilder:
         return self.op("Split", x, self.ints(*[1] * parts), outputs=parts, axis=axis)  # type: ignore[return-value]
 
 
-def normalise(g: GraphBuilder, events: str, width: int, height: int) -> tuple[str, str, str]:
-    """events [B, N, 3] (x px, y px, t us relative) -> planes x/w, y/h, t/t_last, each [B, N].
+def normalise(g: GraphBuilder, events: str, width: int, height: int) -> str:
+    """events [B, N, 3] (x px, y px, t us relative) -> x/w, y/h, t/t_last stacked as [3, B, N].
 
     The rule of pepnet.events.normalise: a window of equal timestamps (t_last
     not positive) gets t = 0. Float32 division of float32 operands rounds as
-    NumPy's float64 division cast to float32 does, so the bits agree.
+    NumPy's float64 division cast to float32 does, so the bits agree, in
+    every runtime: see divide_exactly.
     """
-    x, y, t = (g.op("Squeeze", p, g.ints(2)) for p in g.split(events, 3, axis=2))  # [B, N]
-    t_last = g.op("Slice", t, g.ints(-1), g.ints(np.iinfo(np.int64).max), g.ints(1))  # [B, 1]
+    planes = g.op("Transpose", events, perm=[2, 0, 1])  # [3, B, N]
+    t_last = g.op(
+        "Slice", planes, g.ints(2, -1), g.ints(3, np.iinfo(np.int64).max), g.ints(0, 2)
+    )  # [1, B, 1]
+    span = g.op("Where", g.op("Greater", t_last, g.const(0.0, np.float32)), t_last, g.const(1.0, np.float32))
+    is_time = g.const(np.array([False, False, True]).reshape(3, 1, 1), np.bool_)
+    sensor = g.const(np.array([width, height, 1]).reshape(3, 1, 1), np.float32)
+    return divide_exactly(g, planes, g.op("Where", is_time, span, sensor))  # divisors [3, B, 1]
+
+
+DIGIT = 6  # bits per long-division digit
+EXACT_LIMIT = 2**24  # divisors below it, integer numerators in [0, divisor]: the domain of the exact path
+
+
+def divide_exactly(g: GraphBuilder, num: str, den: str) -> str:
+    """num / den, correctly rounded (IEEE), also in runtimes whose Div is not.
+
+    OpenVINO and tract compute a float Div as num * (1 / den), which is often an
+    ulp off, and an ulp in the normalised points changes the farthest points.
+    Events are integers (pixels, microseconds), 0 <= num <= den < 2^24, so the
+    quotient is built in integer arithmetic, which every runtime does exactly:
+    the fraction's numerator is shifted left by k bits into [den / 2, den),
+    long division in 6-bit digits gives 30 quotient bits, a sticky bit marks
+    any remainder, and the 31-bit integer is cast to float32 (one rounding to
+    nearest, the right one, as guard and sticky bits make it) and scaled by
+    2^-(31 + k), exactly. int64, not int32: tract's simplifier never finishes on
+    this chain in int32. Outside that domain (fractions, num > den) the plain
+    Div is used.
+    """
+    f32, i64 = TensorProto.FLOAT, TensorProto.INT64
     zero, one = g.const(0.0, np.float32), g.const(1.0, np.float32)
-    span = g.op("Where", g.op("Greater", t_last, zero), t_last, one)
-    return (
-        g.op("Div", x, g.const(float(width), np.float32)),
-        g.op("Div", y, g.const(float(height), np.float32)),
-        g.op("Div", t, span),
+    approx = g.op("Div", num, den)
+    whole = g.op("Equal", g.op("Floor", num), num)
+    valid = g.op("And", whole, g.op("And", g.op("LessOrEqual", num, den), g.op("GreaterOrEqual", num, zero)))
+    den_ok = g.op(
+        "And", g.op("Equal", g.op("Floor", den), den), g.op("Less", den, g.const(EXACT_LIMIT, np.float32))
     )
+    valid = g.op("And", valid, den_ok)
+    n = g.op("Cast", g.op("Where", valid, num, zero), to=i64)
+    d = g.op("Cast", g.op("Where", den_ok, den, one), to=i64)
+    unit = g.op("Div", n, d)  # 1 where num == den (the quotient is 1), else 0
+    rest = g.op("Mod", n, d)  # the fraction's numerator, 0 <= rest < den
+    # k from a logarithm, which may be an ulp off, then set right by two exact comparisons
+    restf, denf = g.op("Cast", rest, to=f32), g.op("Cast", d, to=f32)
+    powers = g.const([2.0**p for p in range(32)], np.float32)
+    ratio = g.op("Div", denf, g.op("Max", restf, one))
+    guess = g.op("Floor", g.op("Div", g.op("Log", ratio), g.const(np.log(2.0), np.float32)))
+    k = g.op("Cast", g.op("Min", g.op("Max", guess, zero), g.const(24.0, np.float32)), to=i64)
+    low = g.op("Less", g.op("Mul", restf, g.op("Gather", powers, g.op("Add", k, g.ints(1)))), denf)
+    k = g.op("Add", k, g.op("Cast", low, to=i64))  # one more shift stays below den
+    high = g.op("GreaterOrEqual", g.op("Mul", restf, g.op("Gather", powers, k)), denf)
+    k = g.op("Sub", k, g.op("Cast", high, to=i64))  # this shift reaches den
+    rest = g.op("Cast", g.op("Mul", restf, g.op("Gather", powers, k)), to=i64)  # in [den / 2, den), or 0
+    base = g.const(1 << DIGIT, np.int64)
+    mantissa = None
+    for _ in range(5):  # Div and Mod: one path from each remainder to the next
+        scaled = g.op("Mul", rest, base)
+        digit, rest = g.op("Div", scaled, d), g.op("Mod", scaled, d)
+        mantissa = digit if mantissa is None else g.op("Add", g.op("Mul", mantissa, base), digit)
+    assert mantissa is not None
+    sticky = g.op("Min", rest, g.const(1, np.int64))
+    mantissa = g.op("Add", g.op("Mul", mantissa, g.const(2, np.int64)), sticky)  # 31 bits
+    scales = g.const([2.0 ** -(5 * DIGIT + 1 + p) for p in range(25)], np.float32)
+    fraction = g.op("Mul", g.op("Cast", mantissa, to=f32), g.op("Gather", scales, k))
+    exact = g.op("Add", g.op("Cast", unit, to=f32), fraction)
+    return g.op("Where", valid, exact, approx)
 
 
 @dataclass
@@ -105,15 +163,13 @@ class Batch:
     offsets: str  # [B, 1] int64: b * N
 
 
-def batch_facts(g: GraphBuilder, plane: str, n: int) -> Batch:
-    batch = g.op("Squeeze", g.op("Shape", plane, start=0, end=1), g.ints(0))  # []
+def batch_facts(g: GraphBuilder, stacked: str, n: int) -> Batch:
+    batch = g.op("Squeeze", g.op("Shape", stacked, start=1, end=2), g.ints(0))  # []
     windows = g.op("Unsqueeze", g.op("Range", g.const(0, np.int64), batch, g.const(1, np.int64)), g.ints(1))
     return Batch(n, windows, g.op("Mul", windows, g.const(n, np.int64)))
 
 
-def farthest_point_rows(
-    g: GraphBuilder, planes: tuple[str, str, str], steps: int, b: Batch
-) -> tuple[str, str]:
+def farthest_point_rows(g: GraphBuilder, stacked: str, steps: int, b: Batch) -> tuple[str, str]:
     """FPS from point 0: order [B, steps] (int64) and the distance rows [steps, B, N] of its points.
 
     Row i holds the squared distances of the i-th chosen point to all N points.
@@ -124,7 +180,6 @@ def farthest_point_rows(
     the point chosen before it, then picks the next; the nearest distance
     starts at +inf, so the first step's Min is its row, exactly.
     """
-    stacked = g.op("Concat", *(g.op("Unsqueeze", p, g.ints(0)) for p in planes), axis=0)  # [3, B, N]
     flat = g.op("Reshape", stacked, g.ints(3, -1))  # [3, B * N]
     iterations = -(-steps // UNROLL)
 
@@ -165,7 +220,7 @@ def farthest_point_rows(
         ],
     )
     start = g.op("Mul", b.windows, g.const(0, np.int64))  # [B, 1] zeros: the earliest point
-    far = g.op("Expand", g.const(np.inf, np.float32), g.op("Shape", planes[0]))  # [B, N]
+    far = g.op("Expand", g.const(np.inf, np.float32), g.op("Shape", stacked, start=1))  # [B, N]
     # Scan, not Loop: tract runs Scan only. Its one scan input just counts the iterations.
     counter = g.const(np.arange(iterations), np.int64)
     state = [start, far, stacked, flat, b.offsets]
@@ -208,11 +263,11 @@ def sampling_graph(g: GraphBuilder, events: str, config: PEPNetConfig) -> tuple[
     indices as PEPNet.sample.
     """
     width, height = config.sensor
-    planes = normalise(g, events, width, height)
-    points = g.op("Concat", *(g.op("Unsqueeze", p, g.ints(2)) for p in planes), axis=2)  # [B, N, 3]
+    stacked = normalise(g, events, width, height)  # [3, B, N]
+    points = g.op("Transpose", stacked, perm=[1, 2, 0])  # [B, N, 3]
     counts, n, k = config.centroids, config.num_points, config.k
-    b = batch_facts(g, planes[0], n)
-    order, rows = farthest_point_rows(g, planes, counts[0], b)  # [B, S1], [S1, B, N]; row i: order[:, i]
+    b = batch_facts(g, stacked, n)
+    order, rows = farthest_point_rows(g, stacked, counts[0], b)  # [B, S1], [S1, B, N]; row i: order[:, i]
 
     samples: list[tuple[str, str]] = []
     previous_set = None  # original indices of the previous stage's points, sorted [B, S_prev]
