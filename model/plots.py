@@ -65,7 +65,7 @@ def trajectory(labels, pred: np.ndarray, indices: np.ndarray, path: str | Path, 
 def attention(network, dataset: Dataset, path: str | Path, title: str = "", windows: int = 4) -> None:
     """The temporal attention of a few windows over the last stage's time-ordered centroids (Fig. 6)."""
     network.eval()
-    item = next(iter(DataLoader(dataset, min(windows, len(dataset)))))
+    item = next(iter(DataLoader(dataset, min(windows, len(dataset)))))  # type: ignore[arg-type]
     _, weights = network.forward_with_attention(item["points"])  # [B, S3]
     fig, ax = plt.subplots(figsize=(8, 3.2), layout="constrained")
     steps = np.arange(weights.shape[1])

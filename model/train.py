@@ -47,7 +47,9 @@ from tqdm import tqdm
 from pepnet.files import write_bytes_atomic
 from pepnet.model import networks
 from pepnet.model.checkpoint import LabelStats, load_checkpoint, save_checkpoint
-from pepnet.model.data.windows import WINDOW_KINDS
+from pepnet.model.data.dataset import WindowDataset
+from pepnet.model.data.types import Sequence
+from pepnet.model.data.windows import WINDOW_KINDS, WindowLabels
 from pepnet.model.loss import LOSSES, PoseLoss
 
 
@@ -120,9 +122,9 @@ class SequenceSplit:
 
     name: str
     path: str
-    sequence: object  # pepnet.model.data.ijrr.Sequence
+    sequence: Sequence
     bounds: np.ndarray  # [W, 2] event-index ranges
-    labels: object  # pepnet.model.data.windows.WindowLabels of the same W windows
+    labels: WindowLabels  # of the same W windows
     train: np.ndarray
     val: np.ndarray
     test: np.ndarray
@@ -226,8 +228,6 @@ def window_dataset(
     Training windows are drawn at random only with sampling="random"; the others use the
     deterministic rule and, once `attach_samples` ran, carry their precomputed sampling indices.
     """
-    from pepnet.model.data.dataset import WindowDataset
-
     random_sampling = training and sampling == "random"
     windows = WindowDataset(
         split.sequence,
@@ -302,6 +302,7 @@ class Run:
     optimiser: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LambdaLR
     train_set: ConcatDataset
+    parts: list  # train_set's datasets (WindowDataset or FrameDataset), which draw anew each epoch
     sampler: DistributedSampler
     loader: DataLoader
     val_sets: dict[str, Dataset]
@@ -337,7 +338,7 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
     splits = prepare_sequences(cfg)
     stats = label_stats(splits)
     seed_everything(cfg.seed)  # the same initial weights in every process
-    network = networks.create(cfg.model, tuple(splits[0].sequence.sensor), cfg.num_points).to(procs.device)
+    network = networks.create(cfg.model, splits[0].sequence.sensor, cfg.num_points).to(procs.device)
     attach_samples(network, splits)
     # fused: one kernel per step for all parameters instead of a dozen per tensor
     optimiser = torch.optim.Adam(network.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
@@ -345,7 +346,7 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda e: 0.5 * (1 + math.cos(math.pi * e / cfg.epochs))
     )
-    start, best, history = 1, float("inf"), []
+    start, best, history = 1, float("inf"), list[dict]()
     if cfg.resume:
         start, best, history = _resume(cfg.resume, network, optimiser, scheduler, stats)
     model: nn.Module = network
@@ -353,13 +354,14 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
         model = DistributedDataParallel(
             network, device_ids=[procs.device] if procs.device.type == "cuda" else None
         )
-    train_set = ConcatDataset(
-        [
-            window_dataset(network, s, "train", training=True, seed=cfg.seed + k, sampling=cfg.sampling)
-            for k, s in enumerate(splits)
-        ]
+    parts = [
+        window_dataset(network, s, "train", training=True, seed=cfg.seed + k, sampling=cfg.sampling)
+        for k, s in enumerate(splits)
+    ]
+    train_set: ConcatDataset = ConcatDataset(parts)
+    sampler: DistributedSampler = DistributedSampler(
+        train_set, procs.world, procs.rank, shuffle=True, seed=cfg.seed
     )
-    sampler = DistributedSampler(train_set, procs.world, procs.rank, shuffle=True, seed=cfg.seed)
     batch = min(cfg.batch_size, len(sampler))
     if batch < 2:
         raise ValueError(
@@ -375,8 +377,8 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
             flush=True,
         )
     return Run(
-        cfg, procs, splits, stats, network, model, optimiser, scheduler, train_set, sampler, loader, val_sets,
-        start, best, history,
+        cfg, procs, splits, stats, network, model, optimiser, scheduler, train_set, parts, sampler, loader,
+        val_sets, start, best, history,
     )  # fmt: skip
 
 
@@ -384,7 +386,7 @@ def fit_epoch(run: Run, epoch: int) -> dict:
     """One pass over this process's share of the training windows, then the schedule's step."""
     cfg = run.cfg
     run.sampler.set_epoch(epoch)
-    for part in run.train_set.datasets:
+    for part in run.parts:
         part.set_epoch(epoch)  # fresh random draws of N events, reproducible
     torch.manual_seed(cfg.seed * 1000 + epoch)  # dropout: the same per epoch, resumed or not
     device = run.procs.device

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -60,7 +61,8 @@ def save(path: Path, key: str, arrays: dict[str, npt.NDArray]) -> bool:
     """Write arrays with their key atomically; False (and no file) if the folder is not writable."""
     try:
         with atomic_write(path) as f:
-            np.savez(f, _key=np.array(key), **arrays)
+            contents: dict[str, Any] = {"_key": np.array(key), **arrays}
+            np.savez(f, **contents)
         return True
     except OSError:
         return False

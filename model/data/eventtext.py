@@ -63,7 +63,8 @@ def parse_events(raw: bytes, source: str | Path, width: int, height: int) -> Eve
         columns = _parse_chunk(raw[begin:end], rows, source, line0)
         if len(columns.t):
             _check(columns, source, width, height, last_t)
-            parts.append(Events(columns.t, columns.x, columns.y, columns.p))
+            x, y, p = columns.x.astype(np.uint16), columns.y.astype(np.uint16), columns.p.astype(np.uint8)
+            parts.append(Events(columns.t, x, y, p))
             last_t = int(columns.t[-1])
         line0 += rows
         begin = end
@@ -106,7 +107,7 @@ def _parse_regular(raw: bytes, rows: int, line0: int) -> _Columns | None:
     sep = np.flatnonzero(b < ord("0"))
     if len(sep) != len(pattern) * rows:
         return None
-    sep = sep.reshape(rows, len(pattern))  # [R, 5 or 6]: . ␣ ␣ ␣ [\r] \n
+    sep = sep.reshape(rows, len(pattern))  # type: ignore[assignment]  # [R, 5 or 6]: . ␣ ␣ ␣ [\r] \n
     if not (b[sep] == pattern).all():
         return None
     dot, blank0, blank1, blank2 = sep[:, 0], sep[:, 1], sep[:, 2], sep[:, 3]

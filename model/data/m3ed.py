@@ -51,7 +51,8 @@ def load_m3ed(
         i0 = int(ms_map[first_ms])
         i1 = int(ms_map[last_ms]) if last_ms < len(ms_map) else len(cam["t"])
         events = Events(cam["t"][i0:i1], cam["x"][i0:i1], cam["y"][i0:i1], cam["p"][i0:i1])
-        sensor = tuple(int(v) for v in cam["calib/resolution"][:2]) if "calib/resolution" in cam else SENSOR
+        resolution = cam["calib/resolution"][:2] if "calib/resolution" in cam else SENSOR
+        sensor = (int(resolution[0]), int(resolution[1]))
         calib = (
             Calibration(*(float(v) for v in cam["calib/intrinsics"][:4]))
             if "calib/intrinsics" in cam
@@ -102,4 +103,5 @@ def read_m3ed_poses(pose_h5: str | Path) -> Trajectory:
     if len(ts) == 0 or np.any(np.diff(ts) <= 0):
         raise DataFileError(pose_h5, None, "ts must be non-empty and strictly increasing")
     c0_t_cn = np.linalg.inv(cn_t_c0)
-    return Trajectory(ts, c0_t_cn[:, :3, 3], Rotation.from_matrix(c0_t_cn[:, :3, :3]).as_quat())
+    quaternion = Rotation.from_matrix(c0_t_cn[:, :3, :3]).as_quat()
+    return Trajectory(ts, c0_t_cn[:, :3, 3].astype(np.float64), np.asarray(quaternion, np.float64))

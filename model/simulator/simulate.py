@@ -13,6 +13,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -119,7 +120,9 @@ def simulate(config: SimulationConfig, progress: bool = True) -> Simulation:
             bar.set_postfix(events=f"{total:,}", refresh=False)
             t = t_next
             samples.append(t)
-    empty = Events(np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0))
+    empty = Events(
+        np.zeros(0, np.int64), np.zeros(0, np.uint16), np.zeros(0, np.uint16), np.zeros(0, np.uint8)
+    )
     events = Events.concatenate(chunks) if chunks else empty
     gt_t = np.arange(0, round(end_us) + 1, 1_000_000 // GROUNDTRUTH_HZ, dtype=np.int64)
     rotation, centre = scene.motion.pose(gt_t * 1e-6)
@@ -157,7 +160,7 @@ def simulate_sequence(
     *,
     progress: bool = True,
     events: EventModel | None = None,
-    **options: object,
+    **options: Any,
 ) -> Path:
     """Simulate one sequence and write it in the IJRR layout to out_dir; returns out_dir.
 
