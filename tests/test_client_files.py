@@ -5,6 +5,7 @@ the source tree."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -104,3 +105,33 @@ def test_wheel_builds_without_writing_into_the_source_tree(tmp_path):
         assert f"pepnet_client/{name}" in names
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     assert "pepnet-client = pepnet_client.cli:main" in zipfile.ZipFile(wheel).read(entry).decode()
+
+
+NODE = shutil.which("node")
+NPM = shutil.which("npm")
+
+
+@pytest.mark.skipif(
+    NODE is None or NPM is None or not (CLIENTS / "typescript" / "node_modules").is_dir(),
+    reason="node, npm or the TypeScript SDK's node_modules missing (make clients-setup)",
+)
+def test_npm_package_is_built_by_prepack_and_has_both_entry_points():
+    package = CLIENTS / "typescript"
+    packed = subprocess.run(
+        [str(NPM), "pack", "--dry-run", "--json", "--ignore-scripts=false"],
+        cwd=package, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert packed.returncode == 0, packed.stderr[-2000:]
+    files = {f["path"] for f in json.loads(packed.stdout[packed.stdout.index("[") :])[0]["files"]}
+    wanted = ["src/index.js", "src/index.d.ts", "src/session.js", "src/local.js", "esm/index.mjs"]
+    wanted += ["esm/index.d.mts", "proto/pepnet/v1/pose_service.proto"]
+    assert {f"dist/{name}" for name in wanted} <= files
+    assert not any(f.startswith("dist/test") for f in files)
+    both = (
+        "const cjs = require('./dist/src/index.js');"
+        "import('./dist/esm/index.mjs').then((esm) => {"
+        " if (esm.PoseError !== cjs.PoseError || esm.default !== cjs) process.exit(3);"
+        " console.log(Object.keys(cjs).length); });"
+    )
+    run = subprocess.run([str(NODE), "-e", both], cwd=package, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0 and int(run.stdout) >= 10, run.stderr

@@ -272,7 +272,28 @@ def test_refused_windows_keep_their_place_and_are_not_retried(server):
     assert [type(a) for a in answers] == [Pose, PoseError, Pose]
     err = answers[1]
     assert isinstance(err, PoseError) and err.seq == 7 and err.grpc_code == grpc.StatusCode.INVALID_ARGUMENT
+    assert err.reason == "invalid_argument" and err.field == "x"  # the server's reason, from the wire
     assert session.stats.reconnects == 0 and session.stats.refused == 1
+
+
+def test_queue_full_windows_are_sent_again_after_a_backoff():
+    """A server whose queue holds 2 windows refuses most of a burst with queue_full (RESOURCE_EXHAUSTED):
+    the session backs off, resends from the refused window, and still answers each window once."""
+    busy = ServerThread(queue_size=2, max_batch=1, max_queue_delay_us=0)
+    windows = as_windows(real_windows())[:12]
+    try:
+        with PoseClient(grpc_target=busy.target) as client:
+            session = client.stream(
+                iter(windows), max_in_flight=16, backoff=Backoff(initial_s=0.02, max_s=0.2)
+            )
+            answers = list(session)
+        refused = metric(busy.engine.metrics.render().decode(), "pepnet_errors_total", door="grpc",
+                         route="StreamPoses", reason="queue_full")  # fmt: skip
+    finally:
+        busy.stop()
+    assert [type(a) for a in answers] == [Pose] * len(windows)
+    assert [a.seq for a in answers] == [w.seq for w in windows]
+    assert refused > 0 and session.stats.resent > 0 and session.stats.gave_up == 0
 
 
 def test_session_checks_its_options():

@@ -50,7 +50,11 @@ export interface InferredPose {
   euler: [number, number, number];
 }
 
-const BUSY = new Set(["queue_full", "not_ready", "resource_exhausted", "unavailable"]);
+// Refusals worth another try (the server's reasons it answers with Retry-After, server/core.py RETRY),
+// and gRPC's own names for a server that is busy or unreachable.
+const BUSY = new Set([
+  "queue_full", "over_budget", "too_many_connections", "too_many_streams", "not_ready", "resource_exhausted", "unavailable",
+]); // prettier-ignore
 
 const PROTO = path.join(__dirname, "..", "proto", "pepnet", "v1", "pose_service.proto");
 

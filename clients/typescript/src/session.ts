@@ -54,7 +54,10 @@ export interface Connector {
 }
 
 const RETRYABLE = new Set([14, 8, 4, 13, 2, 10, 1]); // UNAVAILABLE RESOURCE_EXHAUSTED DEADLINE INTERNAL UNKNOWN ABORTED CANCELLED
-const FINAL_REASONS = new Set(["too_large", "invalid_argument", "malformed", "unauthenticated", "unknown_model"]);
+// The server's reasons (WindowError.reason, the pepnet-reason trailer) that no retry can fix.
+const FINAL_REASONS = new Set([
+  "invalid_argument", "malformed", "unsupported_media_type", "unauthenticated", "unknown_model", "too_large",
+]); // prettier-ignore
 
 /** Worth sending again: the server was busy, going away or gone; never a window that breaks a rule. */
 export function retryable(err: PoseError): boolean {

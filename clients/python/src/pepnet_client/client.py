@@ -19,8 +19,12 @@ from pepnet_client.windower import Window
 
 PROTOBUF = "application/x-protobuf"
 Transport = Literal["grpc", "protobuf", "json"]
-# Refusals worth another try: the server's queue is full, it is loading or draining, or unreachable.
-BUSY = {"queue_full", "not_ready", "resource_exhausted", "unavailable"}
+# Refusals worth another try (the server's reasons it answers with Retry-After, server/core.py RETRY),
+# and gRPC's own names for a server that is busy or unreachable.
+BUSY = {
+    "queue_full", "over_budget", "too_many_connections", "too_many_streams", "not_ready",
+    "resource_exhausted", "unavailable",
+}  # fmt: skip
 
 
 class PoseClient:

@@ -88,7 +88,7 @@ class PoseError(Exception):
     def from_window_error(cls, e: pb.WindowError) -> PoseError:
         """One window of a stream refused (the stream goes on)."""
         code = next((c for c in grpc.StatusCode if c.value[0] == e.code), grpc.StatusCode.UNKNOWN)
-        reason = getattr(e, "reason", "") or code.name.lower()  # the server's reason, where the wire has it
+        reason = e.reason or code.name.lower()  # the server's reason (queue_full, invalid_argument, ...)
         return cls(e.message, field=e.field or None, reason=reason, grpc_code=code, seq=e.seq)
 
 

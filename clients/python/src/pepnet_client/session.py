@@ -55,7 +55,11 @@ RETRYABLE = {
     grpc.StatusCode.CANCELLED,  # the server went away mid-call
 }
 _END = object()
-FINAL_REASONS = {"too_large", "invalid_argument", "malformed", "unauthenticated", "unknown_model"}
+# The server's reasons (WindowError.reason, the pepnet-reason trailer) that no retry can fix.
+FINAL_REASONS = {
+    "invalid_argument", "malformed", "unsupported_media_type", "unauthenticated", "unknown_model",
+    "too_large",
+}  # fmt: skip
 
 
 def retryable(err: PoseError) -> bool:
