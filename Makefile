@@ -28,7 +28,7 @@ mypy-tree:
 	ln -s $(CURDIR)/pepnet/*.py $(MYPY_TREE)/pepnet/
 	for d in model export server; do ln -s $(CURDIR)/$$d $(MYPY_TREE)/pepnet/$$d; done
 typecheck: install mypy-tree
-	MYPYPATH=$(MYPY_TREE) $(BIN)/mypy -p pepnet
+	MYPYPATH=$(MYPY_TREE):$(CURDIR)/clients/python/src $(BIN)/mypy -p pepnet
 	$(BIN)/mypy clients/python/src
 
 test: lint typecheck clients-setup
