@@ -139,16 +139,17 @@ def build_model(ckpt: Checkpoint, *, debug_indices: bool = False) -> onnx.ModelP
 
 
 def without_inner_shapes(model: onnx.ModelProto) -> onnx.ModelProto:
-    """Shape inference checks the graph and types its outputs; the intermediate shapes it adds are dropped
-    (and the subgraphs' inputs and outputs keep their type only), so that a runtime given a fixed batch
-    (tract) finds no symbolic "batch" or "unk__" dimension to contradict."""
+    """Shape inference checks the graph and types its outputs; the intermediate shapes it adds are dropped,
+    and the subgraphs' inputs and outputs keep their rank but no dimension (onnxruntime 1.19 wants a shape
+    there), so that a runtime given a fixed batch (tract) finds no symbolic "batch" or "unk__" to contradict."""
     del model.graph.value_info[:]
     for node in model.graph.node:
         for attr in node.attribute:
             if attr.type == onnx.AttributeProto.GRAPH:
                 del attr.g.value_info[:]
                 for value in [*attr.g.input, *attr.g.output]:
-                    value.type.tensor_type.ClearField("shape")
+                    for dim in value.type.tensor_type.shape.dim:
+                        dim.Clear()
     return model
 
 

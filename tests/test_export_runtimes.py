@@ -1,0 +1,178 @@
+"""The one exported file in the other runtimes our users deploy with: OpenVINO, tract, onnxruntime-web
+(wasm, in Node) and the oldest onnxruntime the `serve` extra allows (ONNX's ReferenceEvaluator:
+tests/test_export.py). Each runs the file unmodified on real IJRR windows and must give the FPS and KNN
+indices of onnxruntime (which are PyTorch's, tests/test_export.py) and outputs within 1e-4.
+
+Installed from the package registries as CI installs them: openvino and tract from the `dev` extra,
+onnxruntime-web by `npm ci` from tests/runtimes/package-lock.json, onnxruntime at the `serve` extra's lower
+bound by pip into a temporary folder.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import openvino
+import pytest
+import tract
+from test_export import SENSOR, make_ckpt, real_events, session
+
+from pepnet.events import normalise
+from pepnet.export import export_onnx
+
+ROOT = Path(__file__).parent.parent
+RUNTIMES = Path(__file__).parent / "runtimes"
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory) -> Path:
+    return export_onnx(
+        make_ckpt("pepnet-tiny"),
+        tmp_path_factory.mktemp("rt") / "tiny.onnx",
+        git_commit="x",
+        debug_indices=True,
+    )
+
+
+@pytest.fixture(scope="module")
+def real() -> np.ndarray:
+    return real_events()  # the 40 complete windows of the 8 fixture slices
+
+
+@pytest.fixture(scope="module")
+def expected(model, real) -> list[np.ndarray]:
+    return session(model).run(None, {"events": real})
+
+
+def assert_agrees(got: list[np.ndarray], want: list[np.ndarray], events: np.ndarray | None = None) -> None:
+    """Indices identical, outputs within 1e-4; with events, neighbours may differ where distances tie."""
+    assert len(got) == len(want) == 9  # 3 pose outputs, 6 index outputs
+    for a, b in zip(got, want, strict=True):
+        assert a.shape == b.shape
+        if b.dtype != np.int64:
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)
+    for stage, (a, b) in enumerate(zip(got[3:], want[3:], strict=True)):
+        if events is None or stage % 2 == 0:
+            np.testing.assert_array_equal(a, b)  # the same farthest points (and neighbours)
+    if events is not None:
+        assert_ties_only(events, want[3::2], got[4::2], want[4::2])
+
+
+def assert_ties_only(events, centroids, got, want) -> None:
+    """Each stage's neighbour sets hold the same distances to their centroid: they differ only among
+    points at equal distance (OpenVINO's TopK does not keep the lower index of equal values, as ONNX says)."""
+    xyz = normalise(events, *SENSOR)
+    for c, g, w in zip(centroids, got, want, strict=True):
+        rows = np.arange(len(xyz))[:, None]
+        centre = xyz[rows, c][:, :, None]  # [B, S, 1, 3]
+
+        def dist(idx, centre=centre, xyz=xyz, rows=rows):
+            d = xyz[rows[:, :, None], idx] - centre
+            return np.sort((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2], axis=-1)
+
+        np.testing.assert_array_equal(dist(g), dist(w))
+        assert (g != w).mean() < 1e-3  # and that is rare on real windows
+        xyz = xyz[rows, c]
+
+
+def test_openvino_runs_the_file(model, real, expected):
+    # float32 as the file says: on CPUs with bfloat16 units OpenVINO's default is bfloat16 (5e-3 off)
+    compiled = openvino.Core().compile_model(str(model), "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
+    for batch in (40, 7, 1):  # a dynamic batch
+        request = compiled.create_infer_request()
+        result = request.infer({"events": real[:batch]})
+        got = [result[o] for o in compiled.outputs]
+        assert_agrees(got, [e[:batch] for e in expected], events=real[:batch])
+
+
+def test_tract_runs_the_file(model, real, expected):
+    """tract with the batch fixed (its usual, optimised form); 8 windows, as tract's Scan is slow."""
+    inference = tract.onnx().load(str(model))
+    inference.set_input_fact(0, "8,1024,3,f32")
+    runnable = inference.into_model().into_runnable()
+    got = [t.to_numpy() for t in runnable.run([real[:8]])]
+    assert_agrees(got, [e[:8] for e in expected])
+
+
+def _registry_reachable(host: str) -> bool:
+    try:
+        socket.create_connection((host, 443), timeout=3).close()
+        return True
+    except OSError:
+        return False
+
+
+def oldest_onnxruntime() -> str:
+    """The lower bound of onnxruntime in the `serve` extra of pyproject.toml."""
+    serve = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["serve"]
+    (bound,) = [m.group(1) for r in serve if (m := re.fullmatch(r"onnxruntime>=([\d.]+)", r))]
+    return bound
+
+
+@pytest.mark.network
+def test_the_oldest_onnxruntime_runs_the_file(model, real, expected, tmp_path):
+    if not _registry_reachable("pypi.org"):
+        pytest.skip("pypi.org unreachable: cannot install the oldest onnxruntime")
+    target = tmp_path / "site"
+    pin = f"onnxruntime=={oldest_onnxruntime()}.*"
+    install = [sys.executable, "-m", "pip", "install", "-q", "--disable-pip-version-check", "--no-deps"]
+    subprocess.run([*install, "--target", target, pin], check=True, capture_output=True, timeout=300)
+    np.save(tmp_path / "in.npy", real)
+    script = (
+        "import sys, numpy as np, onnxruntime as ort;"
+        "so = ort.SessionOptions(); so.intra_op_num_threads = 1;"
+        f"s = ort.InferenceSession({str(model)!r}, so, providers=['CPUExecutionProvider']);"
+        f"out = s.run(None, {{'events': np.load({str(tmp_path / 'in.npy')!r})}});"
+        f"np.savez({str(tmp_path / 'out.npz')!r}, *out); print(ort.__version__)"
+    )
+    env = {"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"}
+    done = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().startswith(oldest_onnxruntime()), done.stdout  # not the venv's own
+    with np.load(tmp_path / "out.npz") as out:
+        assert_agrees([out[f"arr_{i}"] for i in range(len(out.files))], expected)
+
+
+@pytest.fixture(scope="module")
+def node_runtime(tmp_path_factory) -> Path:
+    """tests/runtimes with onnxruntime-web installed from its lock file, in a temporary copy."""
+    if shutil.which("node") is None or shutil.which("npm") is None:
+        pytest.fail("Node.js 20 and npm are needed (make test builds the TypeScript SDK with them too)")
+    if not _registry_reachable("registry.npmjs.org"):
+        pytest.skip("registry.npmjs.org unreachable: cannot install onnxruntime-web")
+    folder = tmp_path_factory.mktemp("node")
+    for name in ("package.json", "package-lock.json", "run_web.mjs"):
+        shutil.copy(RUNTIMES / name, folder / name)
+    npm = ["npm", "ci", "--ignore-scripts", "--no-audit", "--no-fund"]
+    subprocess.run(npm, cwd=folder, check=True, capture_output=True, timeout=300)
+    return folder
+
+
+@pytest.mark.network
+def test_onnxruntime_web_runs_the_file(model, real, expected, node_runtime, tmp_path):
+    events = np.ascontiguousarray(real[:8])
+    events.tofile(tmp_path / "in.bin")
+    cmd = ["node", node_runtime / "run_web.mjs", model, tmp_path / "in.bin", "8", "1024", tmp_path]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    result = json.loads((tmp_path / "result.json").read_text())
+    types = {"float32": np.float32, "int64": np.int64}
+    got = [
+        np.fromfile(tmp_path / f"{o['name']}.bin", types[o["type"]]).reshape(o["dims"])
+        for o in result["outputs"]
+    ]
+    assert [o["name"] for o in result["outputs"]] == [
+        o.name for o in ort.InferenceSession(model).get_outputs()
+    ]
+    assert_agrees(got, [e[:8] for e in expected])
