@@ -30,6 +30,9 @@ class BenchmarkSequence:
         return f"{self.scene}_{self.motion}"
 
 
+# Seconds per sequence: at 200 Hz at least 2,000 pose windows each, as the paper's protocol wants.
+DURATION_S = 11.0
+
 SEQUENCES = tuple(
     BenchmarkSequence(scene, motion, seed=10 * i + j + 1)
     for i, scene in enumerate(("shapes", "poster"))
@@ -37,7 +40,7 @@ SEQUENCES = tuple(
 )
 
 
-def build(out_dir: str | Path, duration_s: float = 10.0, only: list[str] | None = None) -> list[Path]:
+def build(out_dir: str | Path, duration_s: float = DURATION_S, only: list[str] | None = None) -> list[Path]:
     """Simulate the benchmark's sequences into out_dir/<scene>_<motion>/; returns their folders.
 
     A sequence whose folder exists with the same recipe in the manifest is kept, so an

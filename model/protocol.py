@@ -135,9 +135,12 @@ def curves(root: str | Path, out: str | Path) -> list[Path]:
 
 
 def markdown(result: dict, reference: str, order: list[str] | None = None) -> str:
-    """Per-sequence medians of every model, the mean of the medians and each mean's ratio to reference."""
+    """Per-sequence medians of every model, then, over the sequences every model has, the mean of the
+    medians, each mean's ratio to the reference's, and on how many of them each model's score
+    (median m + median rad, the paper's Fig. 1) beats the reference's."""
     models = order or sorted(result, key=lambda m: (m in REFERENCES, m))
     sequences = sorted({s for m in models for s in result[m]["sequences"]})
+    common = [s for s in sequences if all(s in result[m]["sequences"] for m in models)]
     lines = [
         "| sequence | " + " | ".join(f"{m} (m) | {m} (deg)" for m in models) + " |",
         "| --- |" + " ---: | ---: |" * len(models),
@@ -150,17 +153,31 @@ def markdown(result: dict, reference: str, order: list[str] | None = None) -> st
                 [f"{s['median_translation_m']:.4f}", f"{s['median_rotation_deg']:.3f}"] if s else ["", ""]
             )
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    means = [
-        (result[m]["mean"]["median_translation_m"], result[m]["mean"]["median_rotation_deg"]) for m in models
-    ]
-    lines.append(
-        "| **mean of medians** | " + " | ".join(f"**{t:.4f}** | **{d:.3f}**" for t, d in means) + " |"
-    )
-    ref = result[reference]["mean"]
-    ref_t, ref_d = ref["median_translation_m"], ref["median_rotation_deg"]
+    if not common:
+        return "\n".join(lines) + "\n"
+
+    def mean(m: str, key: str) -> float:
+        return float(np.mean([result[m]["sequences"][s][key] for s in common]))
+
+    def score(m: str, s: str) -> float:
+        medians = result[m]["sequences"][s]
+        return medians["median_translation_m"] + np.radians(medians["median_rotation_deg"])
+
+    means = [(mean(m, "median_translation_m"), mean(m, "median_rotation_deg")) for m in models]
+    ref_t, ref_d = means[models.index(reference)]
+    label = f"mean of medians ({len(common)} sequences)"
+    lines.append(f"| **{label}** | " + " | ".join(f"**{t:.4f}** | **{d:.3f}**" for t, d in means) + " |")
     lines.append(
         f"| ratio to {reference} | "
-        + " | ".join(f"{t / ref_t:.2f}x | {d / ref_d:.2f}x" for t, d in means)
+        + " | ".join(
+            f"{t / ref_t:.2f}x | {d / ref_d:.2f}x" if ref_d > 0 else f"{t / ref_t:.2f}x | " for t, d in means
+        )
+        + " |"
+    )
+    wins = [sum(score(m, s) < score(reference, s) for s in common) for m in models]
+    lines.append(
+        f"| sequences better than {reference} (m + rad) | "
+        + " | ".join(f"{w} of {len(common)} | " for w in wins)
         + " |"
     )
     return "\n".join(lines) + "\n"

@@ -190,12 +190,12 @@ def benchmark_build(
     out: Annotated[
         str, typer.Argument(help="Folder for the sequences and benchmark.json.")
     ] = "data/benchmark",
-    duration: Annotated[float, typer.Option(help="Seconds per sequence.")] = 10.0,
+    duration: Annotated[float | None, typer.Option(help="Seconds per sequence (default 11).")] = None,
 ) -> None:
     """Simulate the benchmark's sequences (both scenes, all motion kinds, fixed seeds)."""
-    from pepnet.model.benchmark import build
+    from pepnet.model.benchmark import DURATION_S, build
 
-    for path in build(out, duration):
+    for path in build(out, DURATION_S if duration is None else duration):
         console.print(str(path))
 
 
@@ -238,7 +238,10 @@ def benchmark_protocol(
         else:
             options = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling}
             result = protocol.run(benchmark, out, models, split, epochs, only, **options)
-        typer.echo(protocol.markdown(result, reference if reference in result else next(iter(result))))
+        # the table shows the models named (and the references); a report of all of them otherwise
+        shown = [m for m in models if m in result]
+        order = [*shown, *(r for r in protocol.REFERENCES if r in result)] if shown else None
+        typer.echo(protocol.markdown(result, reference if reference in result else next(iter(result)), order))
         if plots:
             for path in protocol.curves(Path(out) / split, plots):
                 console.print(str(path))

@@ -117,6 +117,9 @@ def test_protocol_trains_one_network_per_sequence_and_model_and_resumes(tmp_path
     assert floor["median_translation_m"] < constant["median_translation_m"]
     table = protocol.markdown(result, "baseline-tiny")
     assert "| shapes_6dof |" in table and "ratio to baseline-tiny | 1.00x | 1.00x" in table
+    assert "| sequences better than baseline-tiny (m + rad) | 0 of 1 |" in table  # not better than itself
+    floor_only = protocol.markdown(result, "constant", ["nearest-window", "constant"])
+    assert "| sequences better than constant (m + rad) | 1 of 1 |" in floor_only
 
     (figure,) = protocol.curves(out / "random", tmp_path / "plots")
     assert figure.name == "curves_shapes_6dof.png" and figure.stat().st_size > 10_000

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Reproduces docs/RESULTS.md (the paper's protocol on the simulated benchmark) and the bundled model.
+# Every run is resumable: run it again after an interruption and it continues where it stopped.
+# On the 2-core development machine the whole of it takes several hours (PEPNet-tiny trains at
+# 15-40 windows/s, full PEPNet at 5-10); SEQUENCES and MODELS choose a part of it.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+PEPNET=${PEPNET:-.venv/bin/pepnet}
+SEQUENCES=${SEQUENCES:-shapes_6dof poster_6dof shapes_translation poster_translation shapes_rotation poster_rotation}
+MODELS=${MODELS:-baseline baseline-tiny pepnet-tiny}
+THREADS=${THREADS:-1}
+
+$PEPNET benchmark build data/bench11   # 6 sequences of 11 s, fixed seeds: >= 2,000 pose windows each
+for s in $SEQUENCES; do
+    for m in $MODELS; do
+        # one network per sequence and model, 20 epochs, batch 32, Adam 1e-3 / 1e-4, cosine, the paper's loss
+        $PEPNET benchmark protocol data/bench11 --model "$m" --only "$s" --epochs 20 --threads "$THREADS" --out runs/protocol
+    done
+done
+# full PEPNet on shapes_6dof, 6 epochs (what the CPU budget allowed)
+$PEPNET benchmark protocol data/bench11 --model pepnet --only shapes_6dof --epochs 6 --threads "$THREADS" --out runs/protocol
+# ablation: the squared loss of the authors' code, both kinds of network, shapes_6dof
+$PEPNET benchmark protocol data/bench11 --model pepnet-tiny --model baseline --only shapes_6dof --epochs 20 \
+    --loss mse --threads "$THREADS" --out runs/ablation-mse
+# tables and learning curves
+$PEPNET benchmark protocol data/bench11 --model _ --out runs/protocol --report-only --plots docs/results/curves
+$PEPNET benchmark protocol data/bench11 --model _ --out runs/ablation-mse --report-only
+# the bundled model: the best point network of its scene
+$PEPNET benchmark bundle runs/protocol/random/pepnet-tiny/shapes_6dof/best.pt --assets pepnet/assets
