@@ -80,6 +80,7 @@ def test_stream_command_writes_tum_lines_that_evo_reads(tmp_path):
     assert out.read_text().splitlines()[1].split()[0] == f"{expected[0]:.6f}"
 
 
+@pytest.mark.network  # pip fetches hatchling for the isolated build
 def test_wheel_builds_without_writing_into_the_source_tree(tmp_path):
     package = CLIENTS / "python"
     before = sorted(str(p.relative_to(package)) for p in package.rglob("*") if "__pycache__" not in p.parts)

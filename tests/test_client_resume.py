@@ -63,6 +63,8 @@ class KillAndRestart:
         self.b.close()
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1500)  # 75 s at load 4, 408 s at load 7: 2,000 windows through the model
 def test_sigterm_and_sigkill_mid_stream_every_window_answered_exactly_once():
     events, expected = stream_windows(COUNT)
     windows = as_windows(events)
@@ -102,6 +104,8 @@ def test_sigterm_and_sigkill_mid_stream_every_window_answered_exactly_once():
 @pytest.mark.skipif(
     NODE is None or not DRIVER.is_file(), reason="node or the built TypeScript SDK is missing"
 )
+@pytest.mark.slow
+@pytest.mark.timeout(1500)
 def test_typescript_session_sigterm_and_sigkill_mid_stream(tmp_path: Path):
     from server_support import real_windows as distinct
 
