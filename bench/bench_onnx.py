@@ -11,6 +11,10 @@ accuracy change against FP32 on the same windows. Asserts nothing about time.
 
 --baseline times an earlier export of a variant (same input) against the
 current one, interleaved in the same run (1 thread), and prints the ratio.
+Then, for the current export and the baseline: session creation and latency
+on 1 thread in every runtime of tests/test_export_runtimes.py that loads the
+file (onnxruntime, OpenVINO, tract with a fixed batch, onnxruntime-web in Node
+when tests/runtimes has its node_modules: `npm ci` there).
 
 Windows are the real IJRR slices of tests/fixtures/ijrr; weights are a fixed
 random initialisation (latency does not depend on the weights).
@@ -118,6 +122,82 @@ def bench_baseline(variant: str, current: Path, baseline: Path, windows: np.ndar
     console.print(table)
 
 
+RUNTIMES = Path(__file__).parent.parent / "tests" / "runtimes"
+
+
+def load_onnxruntime(path: Path, batch: int):
+    sess = session(str(path), 1)
+    return lambda x: sess.run(None, {"events": x})
+
+
+def load_openvino(path: Path, batch: int):
+    import openvino
+
+    config = {"INFERENCE_PRECISION_HINT": "f32", "INFERENCE_NUM_THREADS": 1}  # as the file says, 1 thread
+    compiled = openvino.Core().compile_model(str(path), "CPU", config)
+    request = compiled.create_infer_request()
+    return lambda x: request.infer({"events": x})
+
+
+def load_tract(path: Path, batch: int):
+    import tract
+
+    model = tract.onnx().load(str(path))
+    model.set_input_fact(0, f"{batch},1024,3,f32")
+    runnable = model.into_model().into_runnable()
+    return lambda x: runnable.run([x])
+
+
+def web_result(path: Path, x: np.ndarray, repeats: int) -> tuple[float, float]:
+    """onnxruntime-web (wasm, 1 thread) in Node: session creation s, median run s."""
+    import json
+    import subprocess
+
+    with tempfile.TemporaryDirectory() as tmp:
+        np.ascontiguousarray(x).tofile(f"{tmp}/in.bin")
+        cmd = ["node", RUNTIMES / "run_web.mjs", path, f"{tmp}/in.bin", str(len(x)), str(x.shape[1]), tmp]
+        subprocess.run([*cmd, str(repeats)], check=True, capture_output=True, timeout=900)
+        result = json.loads(Path(tmp, "result.json").read_text())
+    return result["load_s"], result["run_s"]
+
+
+def bench_runtimes(variant: str, files: dict[str, Path], windows: np.ndarray, repeats: int) -> None:
+    table = Table(title=f"{variant}: runtimes, 1 thread (session creation s; ms/window at B = 1 and B = 32)")
+    for col in ["runtime", "export", "load s", "B=1", "B=32"]:
+        table.add_column(col, justify="right")
+    loaders = {"onnxruntime": load_onnxruntime, "OpenVINO": load_openvino, "tract": load_tract}
+    for runtime, load in loaders.items():
+        for name, path in files.items():
+            cells = []
+            for batch in (1, 32) if runtime != "tract" else (1,):  # tract: a fixed batch, and slow
+                x = np.ascontiguousarray(np.resize(windows, (batch, *windows.shape[1:])))
+                try:
+                    start = time.perf_counter()
+                    run = load(path, batch)
+                    load_s = time.perf_counter() - start
+                    cells.append((load_s, timed(lambda r=run, x=x: r(x), max(3, repeats // 4)) / batch))
+                except Exception as err:  # a runtime that refuses the file is a result too
+                    cells.append((float("nan"), float("nan")))
+                    table.add_row(runtime, name, "-", f"fails: {str(err).splitlines()[0][:70]}", "")
+                    break
+            else:
+                times = [f"{t * 1e3:.2f}" for _, t in cells] + ["-"] * (2 - len(cells))
+                table.add_row(runtime, name, f"{cells[0][0]:.2f}", *times)
+    if (RUNTIMES / "node_modules").is_dir():
+        for name, path in files.items():
+            row = []
+            for batch in (1, 32):
+                x = np.resize(windows, (batch, *windows.shape[1:])).astype(np.float32)
+                try:
+                    load_s, run_s = web_result(path, x, max(3, repeats // 4))
+                    row.append((load_s, run_s / batch))
+                except Exception as err:
+                    row.append((float("nan"), float("nan")))
+                    print(f"onnxruntime-web, {name}: {err}")
+            table.add_row("onnxruntime-web", name, f"{row[0][0]:.2f}", *[f"{t * 1e3:.2f}" for _, t in row])
+    console.print(table)
+
+
 def bench_variant(
     variant: str, windows: np.ndarray, repeats: int, tmp: Path, peaks: dict, baseline: Path | None = None
 ) -> None:
@@ -156,6 +236,9 @@ def bench_variant(
     console.print(table)
     if baseline is not None:
         bench_baseline(variant, fp32, baseline, windows, repeats * 5)
+    bench_runtimes(
+        variant, {"current": fp32, **({"baseline": baseline} if baseline else {})}, windows, repeats
+    )
 
     # Reduced precision: latency at B = 1 and B = 32 on one thread, and the change against FP32.
     int8 = tmp / f"{variant}.int8.onnx"

@@ -11,14 +11,18 @@ one Mul, a Split, two Add, a Squeeze, one Min. Distances are
 ArgMax and TopK take the lowest index among equal values, as PyTorch's
 stable sort does, so every index matches exactly.
 
-The steps run in one Loop, UNROLL steps per iteration: a few hundred nodes in
+The steps run in one Scan, UNROLL steps per iteration: a few hundred nodes in
 the file instead of thousands (session creation is fast in every runtime),
-and the Loop's per-iteration cost is spread over UNROLL steps.
+and the per-iteration cost is spread over UNROLL steps. Scan, not Loop: tract
+has no Loop. The body names nothing outside itself (OpenVINO miscounts a
+Scan's inputs otherwise), and its one scan input is read (an unread one is
+dropped by OpenVINO, which then runs one iteration, and by tract, which fails).
 
 Portability: every gather is a Gather on a flat view (index + b * size), never
 a GatherElements (onnx's ReferenceEvaluator cannot take more than 64 entries
-along its axis, OpenVINO wants its indices shaped like the data), and every
-Split names its sizes (tract reads no num_outputs).
+along its axis, OpenVINO wants its indices shaped like the data), every Split
+names its sizes (tract reads no num_outputs), and the normalising division is
+exact in integer arithmetic (divide_exactly), as some runtimes' Div is not.
 """
 
 from __future__ import annotations
