@@ -139,9 +139,11 @@ def build_model(ckpt: Checkpoint, *, debug_indices: bool = False) -> onnx.ModelP
 
 
 def without_inner_shapes(model: onnx.ModelProto) -> onnx.ModelProto:
-    """Shape inference checks the graph and types its outputs; the intermediate shapes it adds are dropped,
-    and the subgraphs' inputs and outputs keep their rank but no dimension (onnxruntime 1.19 wants a shape
-    there), so that a runtime given a fixed batch (tract) finds no symbolic "batch" or "unk__" to contradict."""
+    """Shape inference checks the graph and types its outputs; the intermediate shapes it adds are dropped.
+
+    The subgraphs' inputs and outputs keep their rank but no dimension (onnxruntime 1.19 wants a shape
+    there), so that a runtime given a fixed batch (tract) finds no "batch" or "unk__" to contradict.
+    """
     del model.graph.value_info[:]
     for node in model.graph.node:
         for attr in node.attribute:
