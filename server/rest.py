@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import re
 
 from fastapi import FastAPI, Request
@@ -125,6 +126,7 @@ class Gate:
 
     def __init__(self, app: FastAPI, engine: Engine, bodies: BodyReader):
         self.app, self.core, self.bodies = app, engine.core, bodies
+        self.stopping = engine.stopping
         s = engine.settings
         self.open_paths = DOC_PATHS | (HEALTH_PATHS if s.auth_open_health else set())
         self.open_paths |= {"/metrics"} if s.auth_open_metrics else set()
@@ -160,6 +162,12 @@ class Gate:
             # Starlette re-raises what its 500 handler already answered and logged: drop it here
             if not status:
                 await error_response(call.fail(exc))(scope, receive, send_with_id)
+        except asyncio.CancelledError:
+            if status or not self.stopping.is_set():
+                raise
+            # uvicorn cancels what the grace period did not finish: a JSON 503, not its text 500
+            err = ServeError("not_ready", "server: shutting down; the grace period ended before the answer")
+            await error_response(call.fail(err))(scope, receive, send_with_id)
         finally:
             call.route = route_of(scope)
             call.finish(str(status or 500), method=scope["method"], path=scope["path"])

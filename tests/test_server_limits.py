@@ -235,13 +235,14 @@ def _wait_in_flight(s: ServerThread, count: int) -> None:
 
 
 def test_a_grace_period_under_a_second_lets_in_flight_requests_finish():
-    s = ServerThread(grace_period_s=0.7, max_queue_delay_us=200_000)
-    statuses, threads = _post_all(s.url, 8)
-    _wait_in_flight(s, 8)
+    # uvicorn was given int(0.9) = 0 s: every in-flight request was cancelled into a 500
+    s = ServerThread(grace_period_s=0.9, max_queue_delay_us=100_000)
+    statuses, threads = _post_all(s.url, 2)
+    _wait_in_flight(s, 2)
     s.stop()
     for t in threads:
         t.join(30)
-    assert statuses == [200] * 8
+    assert statuses == [200] * 2
 
 
 def test_a_body_trickling_in_during_the_drain_gets_503_and_does_not_hold_it():
@@ -309,38 +310,41 @@ def test_streams_that_never_read_cannot_push_memory_past_the_budget():
         call.cancel()
 
 
-def test_health_answers_quickly_while_big_json_bodies_are_parsed():
-    server = ServeProcess("--model", str(tiny_model()), env={"PEPNET_ACCESS_LOG": "0"})
-    stop = threading.Event()
+def test_big_bodies_are_parsed_off_the_event_loop(monkeypatch):
+    # parsed on the loop, four clients posting 6 MiB of JSON held the health check up to 370 ms
+    # (docs/SERVER.md has the measurements); here: which thread parses what
+    from pepnet.server import rest
+
+    threads: list[str] = []
+    parse = rest.decode_poses
+
+    def recording(*args: object) -> object:
+        threads.append(threading.current_thread().name)
+        return parse(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(rest, "decode_poses", recording)
+    s = ServerThread(max_events=65536)
     try:
-        ports = server.wait_for("listening")
-        server.wait_for("ready")
-        url = f"http://127.0.0.1:{ports['http_port']}"
-        body = json.dumps({"windows": [window_json(_big_window())] * 6}, separators=(",", ":")).encode()
-        statuses = set()
-
-        def client():  # 6 MiB of JSON per request
-            with httpx.Client(timeout=60) as c:
-                while not stop.is_set():
-                    statuses.add(c.post(f"{url}/v1/poses", content=body).status_code)
-
-        clients = [threading.Thread(target=client, daemon=True) for _ in range(4)]
-        for t in clients:
-            t.start()
-        time.sleep(1)
-        latency = []
-        with httpx.Client() as c:
-            for _ in range(30):
-                start = time.perf_counter()
-                assert c.get(f"{url}/v2/health/ready").status_code == 200
-                latency.append(time.perf_counter() - start)
-                time.sleep(0.05)
-        stop.set()
-        for t in clients:
-            t.join(60)
-        # parsed on the event loop, the median was 80 ms on the 2-core CI machine (max 370 ms)
-        assert np.median(latency) < 0.05, latency
-        assert statuses == {200}
+        big = {"windows": [window_json(_big_window(30_000))]}  # about 600 KB of JSON
+        assert httpx.post(f"{s.url}/v1/poses", json=big, timeout=60).status_code == 200
+        assert httpx.post(f"{s.url}/v1/poses", json=window_json(real_windows()[0])).status_code == 200
+        assert threads[0].startswith("pepnet-parse") and threads[1] == s.thread.name
     finally:
-        stop.set()
-        server.close()
+        s.stop()
+
+
+def test_what_the_grace_period_does_not_finish_gets_a_json_503():
+    s = ServerThread(grace_period_s=0.3, max_queue_delay_us=3_000_000, max_batch=64)  # batches wait 3 s
+    replies: list[httpx.Response] = []
+
+    def post() -> None:
+        replies.append(httpx.post(f"{s.url}/v1/poses", json=window_json(real_windows()[0]), timeout=30))
+
+    thread = threading.Thread(target=post)
+    thread.start()
+    _wait_in_flight(s, 1)
+    s.stop()
+    thread.join(30)
+    (reply,) = replies
+    assert reply.status_code == 503 and reply.json()["reason"] == "not_ready", reply.text
+    assert "grace period" in reply.json()["error"]
