@@ -1,8 +1,11 @@
-"""The metadata an exported model carries, and its typed reader (no torch needed).
+"""The model-file contract: the graph's input and outputs, the metadata, its typed reader (no torch).
 
 Everything a server or SDK must know about a model file travels inside the
-file, in ONNX `metadata_props` (string keys, string values; structured values
-as JSON). This module is the one definition of those keys.
+file: one input, `INPUT` [B, N, 3] float32 (x px, y px, t us since the
+window's first event), the outputs of `OUTPUTS` (name -> width of [B, width]
+float32), and the ONNX `metadata_props` (string keys, string values;
+structured values as JSON). The exporter writes and the server reads exactly
+these; this module is their one definition.
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ from google.protobuf.message import Message
 from pydantic import BaseModel, ConfigDict, Field
 
 PREFIX = "pepnet."
+INPUT = "events"
+OUTPUTS = {"translation": 3, "euler": 3, "quaternion": 4}  # in the graph's order; name -> width
 
 
 class ModelMetadata(BaseModel):
@@ -31,6 +36,7 @@ class ModelMetadata(BaseModel):
     package_version: str
     git_commit: str = "unknown"
     config: dict = Field(default_factory=dict, description="the PEPNetConfig as a dict")
+    scene: str = Field("", description="the one scene (sequence) the weights were trained on, if one")
 
     def to_props(self) -> dict[str, str]:
         """As ONNX metadata_props: one `pepnet.<field>` key per field, values JSON-encoded."""

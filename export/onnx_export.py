@@ -22,7 +22,7 @@ from torch import nn
 
 import pepnet
 from pepnet.export.atomic import ExportError, write_atomic
-from pepnet.export.metadata import ModelMetadata
+from pepnet.export.metadata import INPUT, OUTPUTS, ModelMetadata
 from pepnet.export.rewrites import export_copy
 from pepnet.export.sampling_graph import GraphBuilder, sampling_graph
 from pepnet.model.checkpoint import Checkpoint
@@ -30,8 +30,6 @@ from pepnet.model.config import PEPNetConfig
 from pepnet.model.pepnet import PEPNet
 
 OPSET = 18
-INPUT = "events"
-OUTPUTS = ("translation", "euler", "quaternion")
 
 
 def euler_to_quaternion(euler: torch.Tensor) -> torch.Tensor:
@@ -203,7 +201,14 @@ def metadata(ckpt: Checkpoint, commit: str | None) -> ModelMetadata:
         package_version=pepnet.__version__,
         git_commit=commit if commit is not None else git_commit(),
         config=cfg.to_dict(),
+        scene=scene(ckpt.data_summary),
     )
+
+
+def scene(data_summary: dict) -> str:
+    """The sequence a scene-specific model was trained on (the paper's protocol); "" for several."""
+    sequences = data_summary.get("sequences", [])
+    return sequences[0]["name"] if len(sequences) == 1 else ""
 
 
 def export_onnx(

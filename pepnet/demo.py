@@ -76,7 +76,7 @@ def simulate_start(scene: str, motion: str, windows: int, n: int) -> Any:
     trajectory depends on the duration), so this takes seconds, not the full sequence's minute."""
     from scipy.spatial.transform import Rotation
 
-    from pepnet.model.benchmark import SEQUENCES
+    from pepnet.model.benchmark import DURATION_S, SEQUENCES
     from pepnet.model.data.types import Events, Sequence, Trajectory
     from pepnet.model.simulator.esim import EventGenerator
     from pepnet.model.simulator.simulate import GROUNDTRUTH_HZ, SENSOR, Scene, SimulationConfig
@@ -86,7 +86,7 @@ def simulate_start(scene: str, motion: str, windows: int, n: int) -> Any:
         raise ValueError(
             f"scene, motion: the benchmark has {[s.name for s in SEQUENCES]}, not {scene}_{motion}"
         )
-    config = SimulationConfig(scene=scene, motion=motion, duration_s=10.0, seed=recipe.seed)
+    config = SimulationConfig(scene=scene, motion=motion, duration_s=DURATION_S, seed=recipe.seed)
     world = Scene(config)
     end_us = config.duration_s * 1e6
     t = 0.0

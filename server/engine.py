@@ -169,6 +169,7 @@ class Engine:
             "max_message_bytes": s.grpc_max_message_bytes,
             "git_commit": md.git_commit,
             "training_data_json": json.dumps(md.training_data),
+            "scene": md.scene,
         }
 
 

@@ -25,11 +25,11 @@ import numpy.typing as npt
 from google.protobuf import descriptor_pb2, descriptor_pool
 
 from pepnet import __version__
+from pepnet.export.metadata import INPUT, OUTPUTS
 from pepnet.server import kserve_predict_v2_pb2 as kpb
 from pepnet.server.core import Call, ServeError, invalid
 from pepnet.server.engine import Engine, State, wait_all
 from pepnet.server.grpc_calls import lenient, refuse_malformed, unary
-from pepnet.server.model import INPUT, OUTPUTS
 from pepnet.server.validation import Limits, check_count, check_points, require_model
 
 SERVICE = kpb.DESCRIPTOR.services_by_name["GRPCInferenceService"].full_name  # inference.GRPCInferenceService

@@ -17,10 +17,7 @@ import numpy.typing as npt
 import onnxruntime as ort
 
 from pepnet import BUNDLED_MODEL
-from pepnet.export.metadata import MetadataError, ModelMetadata, parse_metadata
-
-INPUT = "events"
-OUTPUTS = {"translation": 3, "quaternion": 4, "euler": 3}  # name -> width of the [B, width] output
+from pepnet.export.metadata import INPUT, OUTPUTS, MetadataError, ModelMetadata, parse_metadata
 
 
 class ModelError(RuntimeError):

@@ -19,10 +19,10 @@ from fastapi.responses import Response
 from pydantic import ValidationError
 
 from pepnet import __version__
+from pepnet.export.metadata import INPUT, OUTPUTS
 from pepnet.server.core import ServeError, invalid
 from pepnet.server.engine import Engine, State, wait_all
 from pepnet.server.httputil import BodyReader, json_response, unless_disconnected
-from pepnet.server.model import INPUT, OUTPUTS
 from pepnet.server.schemas import InferRequest, OutputWanted
 from pepnet.server.validation import Limits, check_count, check_points, require_model
 

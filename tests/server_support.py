@@ -28,6 +28,9 @@ N = 1024
 SLICES = ["shapes_rotation", "poster_translation", "boxes_rotation", "dynamic_translation"]
 
 
+SCENE = "test_scene"  # the one sequence tiny_model() says it was trained on
+
+
 @functools.cache
 def tiny_model() -> Path:
     """A PEPNet-tiny with fresh weights, exported once per test process by the real exporter."""
@@ -42,6 +45,7 @@ def tiny_model() -> Path:
         config=get_config("pepnet-tiny"),
         state_dict=build("pepnet-tiny").state_dict(),
         label_stats=LabelStats([0.0] * 6, [1.0] * 6),
+        data_summary={"sequences": [{"name": SCENE}]},  # scene-specific, as the benchmark's models
     )
     return export_onnx(ckpt, folder / "pepnet-tiny.onnx")
 

@@ -13,6 +13,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 from server_support import (
+    SCENE,
     N,
     ServerThread,
     direct,
@@ -73,7 +74,7 @@ def test_request_id_and_model_info(stub):
     assert dict(call.initial_metadata())["x-request-id"] == "r-42"
     assert (info.num_points, info.sensor_width, info.sensor_height) == (N, 240, 180)
     assert info.min_events == N and info.max_events == MAX_EVENTS and info.max_message_bytes == MAX_MESSAGE
-    assert len(info.sha256) == 64 and info.variant == "pepnet-tiny"
+    assert len(info.sha256) == 64 and info.variant == "pepnet-tiny" and info.scene == SCENE
 
 
 def test_health_and_reflection(channel):

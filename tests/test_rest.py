@@ -7,6 +7,7 @@ import httpx
 import numpy as np
 import pytest
 from server_support import (
+    SCENE,
     N,
     ServerThread,
     direct,
@@ -73,6 +74,7 @@ def test_request_id_is_echoed(client):
     info = r.json()
     assert info["num_points"] == N and info["sensor_width"] == 240 and info["min_events"] == N
     assert info["max_events"] == MAX_EVENTS and info["variant"] == "pepnet-tiny"
+    assert info["scene"] == SCENE  # from the model's metadata
 
 
 def test_protobuf_body_and_answer(client):

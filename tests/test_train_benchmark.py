@@ -48,3 +48,12 @@ def test_bundle_strips_the_optimiser_and_exports_onnx_with_the_label_statistics(
     meta = read_metadata(onnx_path)
     np.testing.assert_allclose(meta.label_mean, source.label_stats.mean)
     assert meta.variant == "pepnet-tiny" and meta.training_data["split"] == "random"
+    assert meta.scene == "shapes_6dof"  # one sequence: a scene-specific model, named in its metadata
+
+
+def test_the_bundled_model_is_scene_specific_and_names_its_scene() -> None:
+    from pepnet import BUNDLED_MODEL
+
+    meta = read_metadata(BUNDLED_MODEL)
+    assert meta.scene in {s.name for s in benchmark.SEQUENCES}
+    assert meta.training_data["windows"] == "pose" and len(meta.training_data["sequences"]) == 1

@@ -113,7 +113,7 @@ class GetModelInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "variant", "sensor_width", "sensor_height", "num_points", "version", "sha256", "min_events", "max_events", "max_windows", "max_batch", "max_message_bytes", "git_commit", "training_data_json")
+    __slots__ = ("name", "variant", "sensor_width", "sensor_height", "num_points", "version", "sha256", "min_events", "max_events", "max_windows", "max_batch", "max_message_bytes", "git_commit", "training_data_json", "scene")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VARIANT_FIELD_NUMBER: _ClassVar[int]
     SENSOR_WIDTH_FIELD_NUMBER: _ClassVar[int]
@@ -128,6 +128,7 @@ class ModelInfo(_message.Message):
     MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     GIT_COMMIT_FIELD_NUMBER: _ClassVar[int]
     TRAINING_DATA_JSON_FIELD_NUMBER: _ClassVar[int]
+    SCENE_FIELD_NUMBER: _ClassVar[int]
     name: str
     variant: str
     sensor_width: int
@@ -142,4 +143,5 @@ class ModelInfo(_message.Message):
     max_message_bytes: int
     git_commit: str
     training_data_json: str
-    def __init__(self, name: _Optional[str] = ..., variant: _Optional[str] = ..., sensor_width: _Optional[int] = ..., sensor_height: _Optional[int] = ..., num_points: _Optional[int] = ..., version: _Optional[str] = ..., sha256: _Optional[str] = ..., min_events: _Optional[int] = ..., max_events: _Optional[int] = ..., max_windows: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., git_commit: _Optional[str] = ..., training_data_json: _Optional[str] = ...) -> None: ...
+    scene: str
+    def __init__(self, name: _Optional[str] = ..., variant: _Optional[str] = ..., sensor_width: _Optional[int] = ..., sensor_height: _Optional[int] = ..., num_points: _Optional[int] = ..., version: _Optional[str] = ..., sha256: _Optional[str] = ..., min_events: _Optional[int] = ..., max_events: _Optional[int] = ..., max_windows: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., git_commit: _Optional[str] = ..., training_data_json: _Optional[str] = ..., scene: _Optional[str] = ...) -> None: ...

@@ -39,6 +39,8 @@ export interface ModelInfo {
   max_message_bytes: number;
   git_commit: string;
   training_data_json: string;
+  /** The one scene (sequence) a scene-specific model was trained on; "" if several. */
+  scene: string;
 }
 
 /** A pose from the Open Inference Protocol route (no server timings there). */
