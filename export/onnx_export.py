@@ -208,7 +208,9 @@ def metadata(ckpt: Checkpoint, commit: str | None) -> ModelMetadata:
 def scene(data_summary: dict) -> str:
     """The sequence a scene-specific model was trained on (the paper's protocol); "" for several."""
     sequences = data_summary.get("sequences", [])
-    return sequences[0]["name"] if len(sequences) == 1 else ""
+    if len(sequences) != 1:
+        return ""
+    return str(sequences[0]["name"] if isinstance(sequences[0], dict) else sequences[0])
 
 
 def export_onnx(

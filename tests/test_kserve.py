@@ -17,9 +17,10 @@ from tritonclient.grpc import service_pb2, service_pb2_grpc
 from tritonclient.utils import InferenceServerException
 
 from pepnet.events import relative_points
+from pepnet.export.metadata import OUTPUTS as CONTRACT
 from pepnet.server import kserve, kserve_gen
 
-OUTPUTS = ["translation", "quaternion", "euler"]
+OUTPUTS = ["translation", "quaternion", "euler"]  # the order server_support.direct() gives a pose in
 MAX_WINDOWS = 8
 
 
@@ -68,7 +69,7 @@ def test_tritonclient_grpc_health_metadata_and_infer_equal_onnxruntime(server, c
     assert meta["name"] == "pepnet" and meta["version"]
     model = client.get_model_metadata("pepnet", as_json=True)
     assert model["inputs"] == [{"name": "events", "datatype": "FP32", "shape": ["-1", str(N), "3"]}]
-    assert [o["name"] for o in model["outputs"]] == OUTPUTS and model["versions"] == ["1"]
+    assert [o["name"] for o in model["outputs"]] == list(CONTRACT) and model["versions"] == ["1"]
 
     windows = real_windows()[:4]
     before = metric(
@@ -97,10 +98,9 @@ def test_typed_contents_in_typed_contents_out(server):
     with grpc.insecure_channel(server.target) as channel:
         reply = service_pb2_grpc.GRPCInferenceServiceStub(channel).ModelInfer(request, timeout=30)
     assert not reply.raw_output_contents
-    got = np.concatenate(
-        [np.array(o.contents.fp32_contents).reshape(list(o.shape)) for o in reply.outputs], axis=1
-    )
-    assert [o.name for o in reply.outputs] == OUTPUTS
+    assert [o.name for o in reply.outputs] == OUTPUTS  # a pose's order
+    by_name = {o.name: np.array(o.contents.fp32_contents).reshape(list(o.shape)) for o in reply.outputs}
+    got = np.concatenate([by_name[k] for k in OUTPUTS], axis=1)
     np.testing.assert_allclose(got, direct(windows), atol=1e-5)
 
 

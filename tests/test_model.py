@@ -42,7 +42,15 @@ def test_output_shape(batch):
 def test_gradients_reach_every_parameter():
     model = build("pepnet-tiny").train()
     model(torch.from_numpy(random_windows(4))).square().sum().backward()
-    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
+    # A softmax ignores a shift of its scores, so the bias of each attention score layer has an
+    # exact-zero gradient in exact arithmetic (what is left is rounding): it must be reached, not moved.
+    shift_invariant = {n for n in dict(model.named_parameters()) if n.endswith("score.bias")}
+    assert shift_invariant and all(model.get_parameter(n).grad is not None for n in shift_invariant)
+    missing = [
+        n
+        for n, p in model.named_parameters()
+        if n not in shift_invariant and (p.grad is None or not torch.any(p.grad != 0))
+    ]
     assert missing == []
 
 

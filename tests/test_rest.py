@@ -292,7 +292,7 @@ def test_v2_infer_checks_the_points(client):
         "translation",
         "quaternion",
         "euler",
-    ]
+    ]  # a pose's order, whatever the order of the model file's outputs
 
 
 def test_still_serving_after_all_the_bad_input(client):
