@@ -17,8 +17,9 @@ for s in $SEQUENCES; do
         $PEPNET benchmark protocol data/bench11 --model "$m" --only "$s" --epochs 20 --threads "$THREADS" --out runs/protocol
     done
 done
-# full PEPNet on shapes_6dof, 6 epochs (what the CPU budget allowed)
+# full PEPNet on shapes_6dof (what the CPU budget allowed): 6 epochs, then resumed onto a 14-epoch cosine
 $PEPNET benchmark protocol data/bench11 --model pepnet --only shapes_6dof --epochs 6 --threads "$THREADS" --out runs/protocol
+$PEPNET benchmark protocol data/bench11 --model pepnet --only shapes_6dof --epochs 14 --threads "$THREADS" --out runs/protocol
 # ablation: the squared loss of the authors' code, both kinds of network, shapes_6dof
 $PEPNET benchmark protocol data/bench11 --model pepnet-tiny --model baseline --only shapes_6dof --epochs 20 \
     --loss mse --threads "$THREADS" --out runs/ablation-mse
