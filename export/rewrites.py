@@ -79,7 +79,7 @@ class PortableStage(nn.Module):
         else:
             x = torch.cat([offsets, gather_points(feats, centre_idx.unsqueeze(-1).expand(-1, -1, k))], dim=-1)
         x = s.local(x)
-        x, _ = s.pool(x, dim=2)
+        x, _ = s.pool(x)  # over the K neighbours
         return s.glob(x)
 
 

@@ -33,13 +33,13 @@ def predict(
     """Predicted poses [W, 6] (translation m, Euler rad: de-standardised) and the window indices [W]."""
     was_training = network.training
     network.eval()
-    from pepnet.model.train import network_samples
+    from pepnet.model.data.samples import batch_samples
 
     key = networks.input_key(network)
     preds, indices = [], []
     try:
         for item in DataLoader(dataset, batch_size):
-            pred = network(item[key].to(device), *network_samples(item, torch.device(device)))
+            pred = network(item[key].to(device), *batch_samples(item, torch.device(device)))
             preds.append(pred.cpu().double().numpy())
             indices.append(item["index"].numpy())
     finally:

@@ -69,10 +69,8 @@ class AttentionPool(nn.Module):
         super().__init__()
         self.score = nn.Linear(d, 1)
 
-    def forward(self, x: torch.Tensor, dim: int = -2) -> tuple[torch.Tensor, torch.Tensor]:
-        """x [..., L, D] pooled over L (dim: the second-to-last axis) -> [..., D] and weights [..., L]."""
-        if dim % x.dim() != x.dim() - 2:
-            raise ValueError(f"dim: attention pools the second-to-last axis, got {dim} for {x.dim()} axes")
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x [..., L, D] pooled over L (the second-to-last axis) -> [..., D] and the weights [..., L]."""
         weights = torch.softmax(self.score(x), dim=-2)  # [..., L, 1]
         # A batched [1, L] x [L, D] product: no [..., L, D] temporary for weights * x.
         return (weights.transpose(-1, -2) @ x).squeeze(-2), weights.squeeze(-1)

@@ -48,6 +48,7 @@ from pepnet.files import write_bytes_atomic
 from pepnet.model import networks
 from pepnet.model.checkpoint import LabelStats, load_checkpoint, save_checkpoint
 from pepnet.model.data.dataset import WindowDataset
+from pepnet.model.data.samples import batch_samples
 from pepnet.model.data.types import Sequence
 from pepnet.model.data.windows import WINDOW_KINDS, WindowLabels
 from pepnet.model.loss import LOSSES, PoseLoss
@@ -306,6 +307,9 @@ class Run:
     sampler: DistributedSampler
     loader: DataLoader
     val_sets: dict[str, Dataset]
+    summary: dict  # what the checkpoints record of the data (_data_summary)
+    standard: tuple[torch.Tensor, torch.Tensor]  # the targets' mean and std, on the device
+    loss_fn: PoseLoss
     start: int = 1
     best: float = float("inf")
     history: list[dict] = field(default_factory=list)
@@ -376,9 +380,12 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
             f"{procs.world} process(es) on {procs.device}, model {cfg.model}",
             flush=True,
         )
+    mean = torch.tensor(stats.mean, dtype=torch.float32, device=procs.device)
+    std = torch.tensor(stats.std, dtype=torch.float32, device=procs.device)
     return Run(
         cfg, procs, splits, stats, network, model, optimiser, scheduler, train_set, parts, sampler, loader,
-        val_sets, start, best, history,
+        val_sets, _data_summary(cfg, splits, splits[0].sequence.sensor), (mean, std),
+        PoseLoss(cfg.alpha, cfg.beta, cfg.loss), start, best, history,
     )  # fmt: skip
 
 
@@ -389,17 +396,14 @@ def fit_epoch(run: Run, epoch: int) -> dict:
     for part in run.parts:
         part.set_epoch(epoch)  # fresh random draws of N events, reproducible
     torch.manual_seed(cfg.seed * 1000 + epoch)  # dropout: the same per epoch, resumed or not
-    device = run.procs.device
-    mean = torch.tensor(run.stats.mean, dtype=torch.float32, device=device)
-    std = torch.tensor(run.stats.std, dtype=torch.float32, device=device)
     record = {"epoch": epoch, "lr": run.optimiser.param_groups[0]["lr"]}
     record |= _train_epoch(
         run.model,
         run.loader,
         run.optimiser,
-        PoseLoss(cfg.alpha, cfg.beta, cfg.loss),
+        run.loss_fn,
         networks.input_key(run.network),
-        (mean, std),
+        run.standard,
         run.procs,
         f"epoch {epoch}/{cfg.epochs}",
         cfg.amp,
@@ -425,8 +429,7 @@ def end_epoch(run: Run, record: dict) -> None:
         "history": run.history,
         "train_config": asdict(cfg),
     }
-    summary = _data_summary(cfg, run.splits, run.splits[0].sequence.sensor)
-    ckpt = networks.to_checkpoint(run.network, run.stats, summary, extra)
+    ckpt = networks.to_checkpoint(run.network, run.stats, run.summary, extra)
     save_checkpoint(out / "last.pt", ckpt)
     if improved:
         save_checkpoint(out / "best.pt", ckpt)
@@ -451,7 +454,7 @@ def _train_epoch(
         x = item[key].to(procs.device)
         target = (item["target"].to(procs.device) - mean) / std
         with torch.autocast(procs.device.type, dtype=torch.bfloat16, enabled=amp):
-            pred = model(x, *network_samples(item, procs.device))
+            pred = model(x, *batch_samples(item, procs.device))
         loss = loss_fn(pred.float(), target)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
@@ -467,13 +470,6 @@ def _train_epoch(
         "seconds": seconds,
         "windows_per_s": seen * procs.world / seconds,
     }
-
-
-def network_samples(item: dict, device: torch.device) -> list:
-    """The extra forward argument of a batch: its precomputed sampling indices, if it has them."""
-    from pepnet.model.data.samples import as_samples
-
-    return [as_samples([t.to(device) for t in item["samples"]])] if "samples" in item else []
 
 
 def _data_summary(cfg: TrainConfig, splits: list[SequenceSplit], sensor) -> dict:

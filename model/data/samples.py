@@ -60,3 +60,8 @@ def as_samples(flat: list[torch.Tensor] | tuple[torch.Tensor, ...]) -> Samples:
     """A batch's flat [centroids_1, neighbours_1, ...] (as the DataLoader stacks them) -> PEPNet's pairs."""
     flat = [t.long() for t in flat]
     return list(zip(flat[0::2], flat[1::2], strict=True))
+
+
+def batch_samples(item: dict, device: torch.device) -> list[Samples]:
+    """The extra forward argument of a batch: its precomputed sampling indices, if it carries them."""
+    return [as_samples([t.to(device) for t in item["samples"]])] if "samples" in item else []
