@@ -7,6 +7,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+POOLS = ("attention", "max")
+TEMPORALS = ("lstm", "none")
+
 
 @dataclass(frozen=True)
 class PEPNetConfig:
@@ -22,6 +25,9 @@ class PEPNetConfig:
     head_width: int = 256
     dropout: float = 0.5
     sensor: tuple[int, int] = field(default=(240, 180))  # (width, height) in pixels
+    # Ablations (docs/RESULTS.md); the defaults are the paper's network.
+    pool: str = "attention"  # how a stage pools its K neighbours: attention or max
+    temporal: str = "lstm"  # the last stage's steps: lstm (A-Bi-LSTM) or none (attention pooling only)
 
     def __post_init__(self) -> None:
         stages = {len(self.widths), len(self.centroids), len(self.local_blocks), len(self.global_blocks)}
@@ -32,6 +38,9 @@ class PEPNetConfig:
             if not self.k <= c <= previous:
                 raise ValueError(f"centroids: each stage needs k <= centroids <= previous points, got {c}")
             previous = c
+        for name, allowed in (("pool", POOLS), ("temporal", TEMPORALS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}: must be one of {list(allowed)}, got {getattr(self, name)!r}")
 
     @property
     def hidden(self) -> int:

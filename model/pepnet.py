@@ -76,6 +76,14 @@ class AttentionPool(nn.Module):
         return (weights.transpose(-1, -2) @ x).squeeze(-2), weights.squeeze(-1)
 
 
+class MaxPool(nn.Module):
+    """Max over one axis (PointNet's pooling): the ablation of AttentionPool, same interface."""
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        pooled, where = x.max(dim=-2)  # [..., D]
+        return pooled, where
+
+
 class Stage(nn.Module):
     """Group around given centroids, standardise, extract locally, aggregate in time, extract globally.
 
@@ -85,7 +93,15 @@ class Stage(nn.Module):
     """
 
     def __init__(
-        self, d_in: int, d_out: int, centroids: int, k: int, n_local: int, n_global: int, bottleneck: float
+        self,
+        d_in: int,
+        d_out: int,
+        centroids: int,
+        k: int,
+        n_local: int,
+        n_global: int,
+        bottleneck: float,
+        pool: str = "attention",
     ):
         super().__init__()
         self.centroids, self.k = centroids, k
@@ -94,7 +110,7 @@ class Stage(nn.Module):
         # already gives d_out channels; only a mismatch (stage 1) needs a layer.
         self.transfer = LinearBN(2 * d_in, d_out) if 2 * d_in != d_out else None
         self.local = nn.Sequential(*[ResidualBlock(d_out, bottleneck) for _ in range(n_local)])
-        self.pool = AttentionPool(d_out)
+        self.pool = AttentionPool(d_out) if pool == "attention" else MaxPool()
         self.glob = nn.Sequential(*[ResidualBlock(d_out, bottleneck) for _ in range(n_global)])
 
     def forward(
@@ -115,15 +131,21 @@ class PEPNet(nn.Module):
         self.config = c = config
         d_ins = (3, *c.widths[:-1])
         self.stages = nn.ModuleList(
-            Stage(d_in, d_out, s, c.k, nl, ng, c.bottleneck)
+            Stage(d_in, d_out, s, c.k, nl, ng, c.bottleneck, c.pool)
             for d_in, d_out, s, nl, ng in zip(
                 d_ins, c.widths, c.centroids, c.local_blocks, c.global_blocks, strict=True
             )
         )
-        self.lstm = nn.LSTM(c.widths[-1], c.hidden, batch_first=True, bidirectional=True)
-        self.temporal = AttentionPool(2 * c.hidden)
+        # temporal = "none" (ablation) pools the last stage's steps without the Bi-LSTM
+        self.lstm = (
+            nn.LSTM(c.widths[-1], c.hidden, batch_first=True, bidirectional=True)
+            if c.temporal == "lstm"
+            else None
+        )
+        width = 2 * c.hidden if self.lstm is not None else c.widths[-1]
+        self.temporal = AttentionPool(width)
         self.head = nn.Sequential(
-            nn.Linear(2 * c.hidden, c.head_width),
+            nn.Linear(width, c.head_width),
             nn.BatchNorm1d(c.head_width),
             nn.ReLU(),
             nn.Dropout(c.dropout),
@@ -139,7 +161,7 @@ class PEPNet(nn.Module):
         feats = points
         for stage, (centre_idx, neighbours) in zip(self.stages, samples, strict=True):
             feats = stage(feats, centre_idx, neighbours)  # [B, S, D]
-        seq, _ = self.lstm(feats)  # [B, S3, 2H], in time order
+        seq = self.lstm(feats)[0] if self.lstm is not None else feats  # [B, S3, 2H], in time order
         pooled, attention = self.temporal(seq)  # [B, 2H], [B, S3]
         return self.head(pooled), attention
 

@@ -64,6 +64,7 @@ class TrainConfig:
     sampling: str = "fixed"  # fixed (deterministic rule, sampling indices cached) or random (N of N + 1)
     loss: str = "norm"  # norm (the paper's ||.||_2 terms) or mse (squared, as the authors' code)
     amp: bool = False  # bf16 autocast for the forward pass (CPUs with AMX, recent GPUs)
+    arch: dict = field(default_factory=dict)  # changes to the network's config (ablations): {"pool": "max"}
     test_fraction: float = 0.3
     val_fraction: float = 0.1  # of the training windows
     max_windows: int | None = None  # per sequence, evenly spaced; None keeps all
@@ -342,7 +343,7 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
     splits = prepare_sequences(cfg)
     stats = label_stats(splits)
     seed_everything(cfg.seed)  # the same initial weights in every process
-    network = networks.create(cfg.model, splits[0].sequence.sensor, cfg.num_points).to(procs.device)
+    network = networks.create(cfg.model, splits[0].sequence.sensor, cfg.num_points, cfg.arch).to(procs.device)
     attach_samples(network, splits)
     # fused: one kernel per step for all parameters instead of a dozen per tensor
     optimiser = torch.optim.Adam(network.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)

@@ -211,6 +211,19 @@ def benchmark_bundle(
         console.print(f"{path} ({path.stat().st_size / 1e6:.2f} MB)")
 
 
+def _key_value(text: str, field: str) -> tuple[str, object]:
+    """KEY=VALUE with a JSON value (16, [256, 128, 64]) or else a plain string (max)."""
+    import json
+
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise typer.BadParameter(f"{field}: must be KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 @benchmark_app.command("protocol")
 def benchmark_protocol(
     benchmark: Annotated[str, typer.Argument(help="The folder `pepnet benchmark build` wrote.")],
@@ -224,6 +237,9 @@ def benchmark_protocol(
     amp: Annotated[bool, typer.Option("--amp/--no-amp", help="bf16 autocast.")] = False,
     loss: Annotated[str, typer.Option(help="norm (the paper's) or mse (the authors' code).")] = "norm",
     sampling: Annotated[str, typer.Option(help="fixed (indices cached) or random (N of N + 1).")] = "fixed",
+    arch: Annotated[
+        list[str] | None, typer.Option(help="KEY=VALUE change to the network's config (ablation); repeat.")
+    ] = None,
     report_only: Annotated[bool, typer.Option(help="Only print the table of what is finished.")] = False,
     plots: Annotated[str | None, typer.Option(help="Write learning curves per sequence here.")] = None,
 ) -> None:
@@ -237,6 +253,7 @@ def benchmark_protocol(
             result = protocol.report(Path(out) / split)
         else:
             options = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling}
+            options["arch"] = dict(_key_value(a, "arch") for a in arch or [])
             result = protocol.run(benchmark, out, models, split, epochs, only, **options)
         # the table shows the models named (and the references); a report of all of them otherwise
         shown = [m for m in models if m in result]

@@ -96,3 +96,45 @@ def test_overfits_eight_windows():
         opt.step()
         losses.append(loss.item())
     assert min(losses[-10:]) < losses[0] / 10
+
+
+def test_ablation_max_pool_takes_the_largest_neighbour_feature():
+    """pool = "max" pools the K neighbours with PointNet's max: unchanged by their order, unlike attention."""
+    stage = PEPNet(PEPNetConfig(name="max", widths=(16, 32, 64), pool="max")).stages[0].pool
+    x = torch.randn(2, 5, 24, 16)  # [B, S, K, D]
+    pooled, _ = stage(x)
+    torch.testing.assert_close(pooled, x.amax(dim=2))
+    torch.testing.assert_close(stage(x.flip(2))[0], pooled)
+
+
+def test_ablation_without_lstm_pools_the_last_stage_directly():
+    config = PEPNetConfig(name="no-lstm", widths=(16, 32, 64), temporal="none")
+    model = PEPNet(config).eval()
+    assert model.lstm is None
+    assert count_parameters(model) < count_parameters(build("pepnet-tiny"))
+    pose, attention = model.forward_with_attention(torch.from_numpy(real_windows(2)))
+    assert pose.shape == (2, 6) and attention.shape == (2, 128)
+
+
+@pytest.mark.parametrize(("key", "value"), [("pool", "avg"), ("temporal", "gru")])
+def test_ablation_values_are_checked(key, value):
+    with pytest.raises(ValueError, match=f"{key}: must be one of"):
+        PEPNetConfig(name="bad", **{key: value})
+
+
+def test_ablation_changes_are_kept_by_the_checkpoint(tmp_path):
+    from pepnet.model import networks
+    from pepnet.model.checkpoint import LabelStats, load_checkpoint, save_checkpoint
+
+    arch = {"pool": "max", "k": 16, "centroids": [512, 256, 64]}  # as TOML or --arch gives them
+    model = networks.create("pepnet-tiny", (240, 180), 1024, arch).eval()
+    assert (model.config.pool, model.config.k, model.config.centroids) == ("max", 16, (512, 256, 64))
+    stats = LabelStats(mean=[0.0] * 6, std=[1.0] * 6)
+    save_checkpoint(tmp_path / "m.pt", networks.to_checkpoint(model, stats, {}))
+    again = load_checkpoint(tmp_path / "m.pt").build_model().eval()
+    assert again.config == model.config
+    pts = torch.from_numpy(real_windows(2))
+    with torch.no_grad():
+        torch.testing.assert_close(again(pts), model(pts))
+    with pytest.raises(ValueError, match=r"arch: unknown keys \['poll'\]"):
+        networks.create("pepnet-tiny", (240, 180), 1024, {"poll": "max"})

@@ -126,3 +126,20 @@ def test_protocol_trains_one_network_per_sequence_and_model_and_resumes(tmp_path
 
     monkeypatch.setattr("pepnet.model.train.train", lambda cfg: pytest.fail("trained again"))
     assert protocol.run(bench, out, ["baseline-tiny", "pepnet-tiny"], "random", 1, **options) == result
+
+
+def test_protocol_command_applies_arch_changes_to_the_network(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from pepnet.cli import app
+
+    bench = tmp_path / "bench"
+    benchmark.build(bench, duration_s=0.4, only=["shapes_6dof"])
+    args = ["benchmark", "protocol", str(bench), "--model", "pepnet-tiny", "--epochs", "1"]
+    args += ["--out", str(tmp_path / "runs"), "--threads", "1", "--arch", "pool=max", "--arch", "k=16"]
+    done = CliRunner().invoke(app, args)
+    assert done.exit_code == 0, done.output
+    config = torch.load(tmp_path / "runs/random/pepnet-tiny/shapes_6dof/best.pt", weights_only=True)["config"]
+    assert (config["pool"], config["k"], config["temporal"]) == ("max", 16, "lstm")
+    refused = CliRunner().invoke(app, [*args[:-4], "--arch", "pool"])
+    assert refused.exit_code == 2 and "arch: must be KEY=VALUE, got 'pool'" in refused.output
