@@ -35,9 +35,14 @@ def run(
     split: str = "random",
     epochs: int = 20,
     only: list[str] | None = None,
+    windows: str = "pose",
     **train_options: object,
 ) -> dict:
-    """Train and score every model on every sequence (or those named in only); returns the report."""
+    """Train and score every model on every sequence (or those named in only); returns the report.
+
+    windows = "stream" (an ablation) cuts the sequence into consecutive windows of N + 1 events
+    instead, about twice as many here: every event used once, as the authors' data script does.
+    """
     from pepnet.model.benchmark import sequence_paths
     from pepnet.model.evaluate import evaluate
     from pepnet.model.train import TrainConfig, train
@@ -45,7 +50,7 @@ def run(
     paths = [p for p in sequence_paths(benchmark_dir) if only is None or p.name in only]
     root = Path(out) / split
     for path in paths:
-        write_references(path, root, split)
+        write_references(path, root, split, windows)
         for model in models:
             run_dir = root / model / path.name
             if _finished(run_dir, epochs):
@@ -56,7 +61,7 @@ def run(
                 model=model,
                 split=split,
                 epochs=epochs,
-                windows="pose",
+                windows=windows,
             )
             cfg = replace(cfg, **train_options)  # type: ignore[arg-type]
             if (run_dir / "last.pt").is_file():
@@ -72,14 +77,14 @@ def _finished(run_dir: Path, epochs: int) -> bool:
     return done.is_file() and json.loads(done.read_text())["epochs"] >= epochs
 
 
-def write_references(path: Path, root: Path, split: str) -> dict:
+def write_references(path: Path, root: Path, split: str, windows: str = "pose") -> dict:
     """The constant pose and the nearest-window floor on one sequence's test windows.
 
     Written as root/<reference>/<sequence>/metrics.json, beside the networks' evaluations.
     """
     from pepnet.model.train import TrainConfig, prepare_sequences, targets
 
-    (s,) = prepare_sequences(TrainConfig(sequences=[str(path)], split=split, windows="pose"))
+    (s,) = prepare_sequences(TrainConfig(sequences=[str(path)], split=split, windows=windows))
     y = targets(s.labels)
     seen = np.concatenate([s.train, s.val])  # everything a network may learn from
     predictions = {

@@ -240,6 +240,9 @@ def benchmark_protocol(
     arch: Annotated[
         list[str] | None, typer.Option(help="KEY=VALUE change to the network's config (ablation); repeat.")
     ] = None,
+    windows: Annotated[
+        str, typer.Option(help="pose (one per ground-truth pose) or stream (consecutive; ablation).")
+    ] = "pose",
     report_only: Annotated[bool, typer.Option(help="Only print the table of what is finished.")] = False,
     plots: Annotated[str | None, typer.Option(help="Write learning curves per sequence here.")] = None,
 ) -> None:
@@ -254,7 +257,7 @@ def benchmark_protocol(
         else:
             options = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling}
             options["arch"] = dict(_key_value(a, "arch") for a in arch or [])
-            result = protocol.run(benchmark, out, models, split, epochs, only, **options)
+            result = protocol.run(benchmark, out, models, split, epochs, only, windows, **options)
         # the table shows the models named (and the references); a report of all of them otherwise
         shown = [m for m in models if m in result]
         order = [*shown, *(r for r in protocol.REFERENCES if r in result)] if shown else None

@@ -128,18 +128,34 @@ def test_protocol_trains_one_network_per_sequence_and_model_and_resumes(tmp_path
     assert protocol.run(bench, out, ["baseline-tiny", "pepnet-tiny"], "random", 1, **options) == result
 
 
-def test_protocol_command_applies_arch_changes_to_the_network(tmp_path: Path) -> None:
+def test_protocol_command_applies_arch_and_window_changes(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
     from pepnet.cli import app
 
     bench = tmp_path / "bench"
     benchmark.build(bench, duration_s=0.4, only=["shapes_6dof"])
-    args = ["benchmark", "protocol", str(bench), "--model", "pepnet-tiny", "--epochs", "1"]
+    args = [
+        "benchmark",
+        "protocol",
+        str(bench),
+        "--model",
+        "pepnet-tiny",
+        "--epochs",
+        "1",
+        "--windows",
+        "stream",
+    ]
     args += ["--out", str(tmp_path / "runs"), "--threads", "1", "--arch", "pool=max", "--arch", "k=16"]
     done = CliRunner().invoke(app, args)
     assert done.exit_code == 0, done.output
-    config = torch.load(tmp_path / "runs/random/pepnet-tiny/shapes_6dof/best.pt", weights_only=True)["config"]
-    assert (config["pool"], config["k"], config["temporal"]) == ("max", 16, "lstm")
+    run = tmp_path / "runs/random/pepnet-tiny/shapes_6dof"
+    ckpt = torch.load(run / "best.pt", weights_only=True)
+    assert (ckpt["config"]["pool"], ckpt["config"]["k"], ckpt["config"]["temporal"]) == ("max", 16, "lstm")
+    assert ckpt["data_summary"]["windows"] == "stream"
+    # the references are scored on the same (stream) test windows as the network
+    tested = json.loads((run / "metrics.json").read_text())["sequences"]["shapes_6dof"]["windows"]
+    constant = tmp_path / "runs/random/constant/shapes_6dof/metrics.json"
+    assert json.loads(constant.read_text())["sequences"]["shapes_6dof"]["windows"] == tested
     refused = CliRunner().invoke(app, [*args[:-4], "--arch", "pool"])
     assert refused.exit_code == 2 and "arch: must be KEY=VALUE, got 'pool'" in refused.output
