@@ -2,4 +2,5 @@
 
 from pepnet.cli import app
 
-app(prog_name="pepnet")
+if __name__ == "__main__":  # not when a spawned or forkserver process imports this as __mp_main__
+    app(prog_name="pepnet")

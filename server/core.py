@@ -76,6 +76,9 @@ class ServeError(Exception):
         super().__init__(message)
         self.reason, self.message, self.field = reason, message, field
 
+    def __reduce__(self) -> tuple[type[ServeError], tuple[str, str, str | None]]:
+        return ServeError, (self.reason, self.message, self.field)  # from a parser process, whole
+
     @property
     def http_status(self) -> int:
         return KINDS[self.reason][0]

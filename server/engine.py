@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import enum
-import functools
 import json
 import logging
 from collections.abc import Awaitable, Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from typing import ParamSpec, TypeVar
+from typing import TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -20,13 +19,12 @@ from pepnet.server.batcher import Batcher, Result
 from pepnet.server.core import Core, ServeError
 from pepnet.server.metrics import Metrics
 from pepnet.server.model import PoseModel, inspect
+from pepnet.server.parsing import ParsePool
 from pepnet.server.settings import ServerSettings
 from pepnet.server.validation import Limits, Window
 
 log = logging.getLogger("pepnet.server")
-P = ParamSpec("P")
 T = TypeVar("T")
-OFFLOAD_BYTES = 256 * 1024  # bodies from this size are parsed in the parse thread, not on the loop
 
 
 class State(enum.Enum):
@@ -90,6 +88,7 @@ class Engine:
         self.budget = Budget(settings.memory_budget_bytes, self.metrics)
         # one thread: big bodies are parsed one at a time, and the loop waits for the GIL behind one
         self._parser = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pepnet-parse")
+        self.parsers = ParsePool(settings.parse_workers) if settings.parse_workers else None
         self.state = State.LOADING
         self.watchers: list[Callable[[State], Awaitable[None]]] = []  # e.g. the gRPC health service
         self.stopping = asyncio.Event()  # set when the doors stop taking new work; open streams end
@@ -111,7 +110,8 @@ class Engine:
             model.warm_up(s.max_batch)
             return model
 
-        model = await asyncio.to_thread(build)
+        parsers = self.parsers.start() if self.parsers else asyncio.sleep(0)
+        model, _ = await asyncio.gather(asyncio.to_thread(build), parsers)
         self.batcher = Batcher(
             model.run, self.metrics, s.max_batch, s.max_queue_delay_us * 1e-6, s.queue_size
         )
@@ -122,15 +122,23 @@ class Engine:
         if self.batcher is not None:
             await self.batcher.close()
         self._parser.shutdown(wait=False)
+        if self.parsers is not None:
+            self.parsers.close()
         await self.set_state(State.STOPPED)
 
-    async def decode(self, size: int, parse: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T:
-        """Parse and validate a body of `size` bytes; a big one in the parse thread, so that the loop
-        (health checks, every other client) is not blocked while an 8 MiB JSON is read."""
-        if size < OFFLOAD_BYTES:
-            return parse(*args, **kwargs)
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._parser, functools.partial(parse, *args, **kwargs))
+    async def decode(self, size: int, job: Callable[[], T], *, json_body: bool = False) -> T:
+        """job() parses and validates a body of `size` bytes: a small one here; a big one off the
+        loop, so that health checks and every other client are served meanwhile. Big JSON goes to a
+        parser process (orjson and pydantic hold the GIL for a whole body, in a thread too); big
+        protobuf to the parse thread (its byte fields are copied at memory speed)."""
+        if size < self.settings.parse_offload_bytes:
+            self.metrics.parses.labels("loop").inc()
+            return job()
+        if json_body and self.parsers is not None:
+            self.metrics.parses.labels("process").inc()
+            return await self.parsers.run(job)
+        self.metrics.parses.labels("thread").inc()
+        return await asyncio.get_running_loop().run_in_executor(self._parser, job)
 
     def deadline(self, timeout_s: float | None) -> float:
         """When a request must be answered (loop time); request_timeout_s is the default and the longest."""

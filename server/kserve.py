@@ -16,6 +16,7 @@ gives reflection one pool with them and the default pool's services.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -171,7 +172,9 @@ class KServeServicer:
             size = request.ByteSize()
             with engine.budget.holding(size):
                 self._model(request.model_name, request.model_version)
-                events, raw = await engine.decode(size, parse_infer, request, engine.limits)
+                events, raw = await engine.decode(
+                    size, functools.partial(parse_infer, request, engine.limits)
+                )
                 deadline = engine.deadline(context.time_remaining())
                 results = await wait_all(engine.submit_points(list(events), deadline), deadline)
             call.windows = len(results)

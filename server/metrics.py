@@ -60,6 +60,12 @@ class Metrics:
         self.batch_size = Histogram(
             "pepnet_batch_size", "Windows per batch", buckets=BATCH_BUCKETS, registry=r
         )
+        self.parses = Counter(
+            "pepnet_body_parses",
+            "Request bodies parsed, by where: loop (small), thread (big binary), process (big JSON)",
+            ["where"],
+            registry=r,
+        )
         self.in_flight = Gauge("pepnet_in_flight", "Requests being answered, by door", ["door"], registry=r)
         self.queue_depth = Gauge("pepnet_queue_depth", "Windows waiting for a batch", registry=r)
         self.open_streams = Gauge("pepnet_open_streams", "Open StreamPoses calls", registry=r)

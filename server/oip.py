@@ -9,6 +9,7 @@ three outputs. It shares the batcher with every other route.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -80,7 +81,8 @@ def parse_infer(body: bytes, header_length: str | None, limits: Limits) -> tuple
             )
         events = events.reshape(shape)
     check_points(events, limits)
-    return request, np.ascontiguousarray(events)
+    # the request without its data (now `events`): what a parser process sends back stays small
+    return request.model_copy(update={"inputs": []}), np.ascontiguousarray(events)
 
 
 def infer_response(request: InferRequest, name: str, outputs: dict[str, np.ndarray]) -> Response:
@@ -159,7 +161,8 @@ def oip_router(engine: Engine, bodies: BodyReader) -> APIRouter:
         require_model(model, name)
         async with bodies.read(request) as body:
             header = request.headers.get(BINARY_HEADER)
-            parsed, events = await engine.decode(len(body), parse_infer, body, header, engine.limits)
+            job = functools.partial(parse_infer, body, header, engine.limits)
+            parsed, events = await engine.decode(len(body), job, json_body=header is None)
             deadline = engine.deadline(None)
             waiting = wait_all(engine.submit_points(list(events), deadline), deadline)
             results = await unless_disconnected(request, waiting)

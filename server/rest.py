@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import re
 
 from fastapi import FastAPI, Request
@@ -41,7 +42,7 @@ def timeout_header(request: Request) -> float | None:
 
 
 def decode_poses(media: str, body: bytes, limits: Limits, model_name: str) -> list[Window]:
-    """A /v1/poses body (JSON or protobuf) to valid windows (runs in the parse thread when big)."""
+    """A /v1/poses body (JSON or protobuf) to valid windows (off the loop when big: Engine.decode)."""
     if media in PROTOBUF_TYPES:
         message = wire.parse_request(body)
         require_model(message.model, model_name)
@@ -88,9 +89,8 @@ def create_app(engine: Engine) -> Gate:
                 f"Content-Type: must be application/json or {PROTOBUF}, got {media!r}",
             )
         async with bodies.read(request) as body:
-            windows = await engine.decode(
-                len(body), decode_poses, media, body, engine.limits, settings.model_name
-            )
+            job = functools.partial(decode_poses, media, body, engine.limits, settings.model_name)
+            windows = await engine.decode(len(body), job, json_body=media not in PROTOBUF_TYPES)
             results = await unless_disconnected(request, engine.predict(windows, engine.deadline(timeout)))
         request.state.call.windows = len(windows)
         accept = request.headers.get("accept", "")

@@ -50,6 +50,17 @@ class ServerSettings(BaseSettings):
         "stream has not sent), server-wide; beyond it windows are refused (over_budget)",
     )
 
+    # Parsing (off the event loop, so that a big body does not hold up health checks and other clients)
+    parse_offload_bytes: int = Field(
+        256 * 1024,
+        ge=0,
+        description="bodies from this size are parsed off the event loop: JSON in a parser process, "
+        "protobuf in a thread",
+    )
+    parse_workers: int = Field(
+        1, ge=0, description="parser processes for big JSON bodies (0: JSON in the thread too)"
+    )
+
     # The dynamic batcher and onnxruntime
     max_batch: int = Field(32, ge=1, description="most windows in one model call")
     max_queue_delay_us: int = Field(1000, ge=0, description="longest a window waits for a batch to fill")

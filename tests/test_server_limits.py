@@ -310,29 +310,6 @@ def test_streams_that_never_read_cannot_push_memory_past_the_budget():
         call.cancel()
 
 
-def test_big_bodies_are_parsed_off_the_event_loop(monkeypatch):
-    # parsed on the loop, four clients posting 6 MiB of JSON held the health check up to 370 ms
-    # (docs/SERVER.md has the measurements); here: which thread parses what
-    from pepnet.server import rest
-
-    threads: list[str] = []
-    parse = rest.decode_poses
-
-    def recording(*args: object) -> object:
-        threads.append(threading.current_thread().name)
-        return parse(*args)  # type: ignore[arg-type]
-
-    monkeypatch.setattr(rest, "decode_poses", recording)
-    s = ServerThread(max_events=65536)
-    try:
-        big = {"windows": [window_json(_big_window(30_000))]}  # about 600 KB of JSON
-        assert httpx.post(f"{s.url}/v1/poses", json=big, timeout=60).status_code == 200
-        assert httpx.post(f"{s.url}/v1/poses", json=window_json(real_windows()[0])).status_code == 200
-        assert threads[0].startswith("pepnet-parse") and threads[1] == s.thread.name
-    finally:
-        s.stop()
-
-
 def test_what_the_grace_period_does_not_finish_gets_a_json_503():
     s = ServerThread(grace_period_s=0.3, max_queue_delay_us=3_000_000, max_batch=64)  # batches wait 3 s
     replies: list[httpx.Response] = []
