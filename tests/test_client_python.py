@@ -96,6 +96,73 @@ def test_windower_refuses_bad_chunks():
         Windower(0)
 
 
+def test_windows_own_their_events_when_the_caller_reuses_its_buffers():
+    """A camera driver refills the same arrays for every chunk: the windows (views of the windower's
+    one copy of the events) must keep the events they were cut from, tail and all."""
+    ev = load_ijrr_slice("shapes_rotation")
+    n, chunk = 8, 5
+    buffers = {k: np.empty(chunk, dtype=v.dtype) for k, v in ev.items()}
+    windower, windows = Windower(n), []
+    for a in range(0, 50, chunk):
+        for k, buf in buffers.items():
+            buf[:] = ev[k][a : a + chunk]
+        windows += windower.push(buffers["t"], buffers["x"], buffers["y"], buffers["p"])
+    for buf in buffers.values():
+        buf[:] = 0
+    assert [len(w) for w in windows] == [n + 1] * 5 and windower.pending == 50 - 5 * (n + 1)
+    for i, w in enumerate(windows):  # windows spanning 2 chunks, each cut from the tail and the next chunk
+        a, b = i * (n + 1), (i + 1) * (n + 1)
+        assert w.t.tolist() == ev["t"][a:b].tolist() and w.x.tolist() == ev["x"][a:b].tolist()
+        assert w.p is not None and w.p.tolist() == ev["p"][a:b].tolist()
+
+
+def test_a_window_held_over_many_chunks_and_chunks_of_many_windows():
+    ev = load_ijrr_slice("poster_translation")
+    n = 64
+    windower, windows = Windower(n), []
+    sizes = [10] * 6 + [0, 5 + 3 * (n + 1), 1, n + 1, 2]  # a tail over 7 pushes, then 3 windows in one push
+    a = 0
+    for size in sizes:
+        windows += windower.push(*(ev[k][a : a + size] for k in "txyp"))
+        a += size
+    assert windower.pending == a % (n + 1)
+    assert [w.seq for w in windows] == list(range(a // (n + 1)))
+    for w in windows:
+        lo = w.seq * (n + 1)
+        assert w.t.tolist() == ev["t"][lo : lo + n + 1].tolist()
+
+
+def test_points_of_any_window_length_are_the_reference_rule():
+    """Windows of N + 1 events drop only the last one (the windower's case); other lengths take
+    floor(i * M / N), computed once per (M, N): asked in turn, each keeps its own indices."""
+    from pepnet.events import relative_points
+
+    ev = load_ijrr_slice("boxes_rotation")
+    for _ in range(2):
+        for m, n in [(1025, 1024), (3000, 1024), (1024, 1024), (5000, 7), (9, 8), (1, 1)]:
+            w = Window.of(ev["t"][:m], ev["x"][:m], ev["y"][:m], ev["p"][:m])
+            got = w.points(n)
+            assert got.dtype == np.float32 and got.flags.c_contiguous
+            assert np.array_equal(got, relative_points(w.t, w.x, w.y, n)), (m, n)
+            got[:] = -1  # the caller's to change: the next call is unaffected
+            assert np.array_equal(w.points(n), relative_points(w.t, w.x, w.y, n))
+
+
+def test_every_integer_dtype_gives_the_same_windows():
+    """uint16 x/y pass without a pass over the data, wider integers and floats are checked value by value:
+    the windows and their bytes are the same whatever the caller's types."""
+    ev = load_ijrr_slice("dynamic_rotation")
+    want = [w.encode().SerializeToString() for w in Windower(16).push(ev["t"], ev["x"], ev["y"], ev["p"])]
+    for types in [(np.float64, np.int64, np.uint32, np.int16), (np.uint64, np.float32, np.int32, np.uint16)]:
+        cast = [ev[k].astype(d) for k, d in zip("txyp", types, strict=True)]
+        got = [w.encode().SerializeToString() for w in Windower(16).push(*cast)]
+        assert got == want, types
+    with pytest.raises(ValueError, match=r"^p: must hold integers in \[0, 255\], got 256 at index 2$"):
+        Windower(4).push([1, 2, 3], [0, 0, 0], [0, 0, 0], np.array([0, 1, 256], dtype=np.uint16))
+    with pytest.raises(ValueError, match=r"^x: must hold integers in \[0, 65535\], got -1 at index 1$"):
+        Windower(4).push([1, 2], np.array([0, -1], dtype=np.int32), [0, 0])
+
+
 def test_stubs_are_the_servers():
     """The client's stubs come from the same proto/ (tests/test_server_proto.py holds the server's to it)."""
     from pepnet.server import gen_proto

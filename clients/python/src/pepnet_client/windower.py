@@ -11,6 +11,7 @@ clients/vectors hold this module to the reference rule.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,9 +27,10 @@ DTYPES: dict[str, np.dtype[Any]] = {
     "y": np.dtype("<u2"),
     "p": np.dtype("u1"),
 }
+NATIVE = {k: d.newbyteorder("=") for k, d in DTYPES.items()}  # what windows hold in memory
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, slots=True)
 class Window:
     """A window of M events: t int64 microseconds, x/y pixel coordinates, p polarities (or None)."""
 
@@ -48,7 +50,7 @@ class Window:
         seq: int = 0,
     ) -> Window:
         """A window from arrays of your own (checked like the windower's input)."""
-        columns = _columns(t, x, y, p)
+        columns = {k: v.astype(NATIVE[k]) for k, v in _checked(t, x, y, p).items()}  # the window's own copies
         return cls(columns["t"], columns["x"], columns["y"], columns.get("p"), seq)
 
     def __len__(self) -> int:
@@ -66,17 +68,22 @@ class Window:
         m = len(self.t)
         if not 0 < n <= m:
             raise ValueError(f"n: must be in [1, {m}] for a window of {m} events, got {n}")
-        idx = sample_indices(m, n)
-        return np.stack([self.x[idx], self.y[idx], self.t[idx] - self.t[idx[0]]], axis=1).astype(np.float32)
+        take = _sampling(m, n)
+        out = np.empty((n, 3), dtype=np.float32)
+        out[:, 0] = self.x[take]
+        out[:, 1] = self.y[take]
+        t = self.t[take]
+        out[:, 2] = t - t[0]  # in int64, then one rounding to float32, as pepnet.events does
+        return out
 
     def encode(self) -> pb.EventWindow:
         """The wire's EventWindow: the arrays as little-endian bytes."""
         return pb.EventWindow(
             num_events=len(self.t),
-            t=self.t.astype(DTYPES["t"]).tobytes(),
-            x=self.x.astype(DTYPES["x"]).tobytes(),
-            y=self.y.astype(DTYPES["y"]).tobytes(),
-            p=b"" if self.p is None else self.p.astype(DTYPES["p"]).tobytes(),
+            t=_wire(self.t, "t"),
+            x=_wire(self.x, "x"),
+            y=_wire(self.y, "y"),
+            p=b"" if self.p is None else _wire(self.p, "p"),
             seq=self.seq,
         )
 
@@ -112,28 +119,53 @@ class Windower:
         self, t: npt.ArrayLike, x: npt.ArrayLike, y: npt.ArrayLike, p: npt.ArrayLike | None = None
     ) -> list[Window]:
         """Append a chunk of events (in time order); return the windows it completes, oldest first."""
-        chunk = _columns(t, x, y, p)
+        chunk = _checked(t, x, y, p)
         if self._tail is None:
-            self._tail = {k: v[:0] for k, v in chunk.items()}
+            self._tail = {k: np.empty(0, dtype=NATIVE[k]) for k in chunk}
         elif chunk.keys() != self._tail.keys():
             sent = "with" if "p" in self._tail else "without"
             raise ValueError(
                 f"p: this stream's first chunk came {sent} polarities; every chunk must do the same"
             )
-        events = {k: np.concatenate([self._tail[k], v]) for k, v in chunk.items()}
-        count = len(events["t"]) // self.size  # = len(pepnet.events.cut_windows(len(t), n))
-        windows = []
-        for i in range(count):
-            cut = {k: v[i * self.size : (i + 1) * self.size] for k, v in events.items()}
-            windows.append(Window(cut["t"], cut["x"], cut["y"], cut.get("p"), self.next_seq))
-            self.next_seq += 1
-        self._tail = {k: v[count * self.size :] for k, v in events.items()}
-        return windows
+        held = len(self._tail["t"])
+        total = held + len(chunk["t"])
+        count = total // self.size  # = len(pepnet.events.cut_windows(total, n))
+        cut = count * self.size
+        # One copy of every event (the tail, then the chunk, cast to the wire's types on the way):
+        # the windows are rows of it, never views of the caller's arrays, which a driver may reuse.
+        rows, tail = {}, {}
+        for k, v in chunk.items():
+            # casting="unsafe" is exact here: _checked kept only values the wire's type holds
+            events = np.concatenate([self._tail[k], v], dtype=NATIVE[k], casting="unsafe")
+            rows[k] = events[:cut].reshape(count, self.size)
+            tail[k] = events[cut:]
+        self._tail = tail
+        seq = self.next_seq
+        self.next_seq += count
+        polarities = rows["p"] if "p" in rows else [None] * count
+        columns = zip(rows["t"], rows["x"], rows["y"], polarities, strict=True)
+        return [Window(wt, wx, wy, wp, seq + i) for i, (wt, wx, wy, wp) in enumerate(columns)]
 
 
 def sample_indices(m: int, n: int) -> npt.NDArray[np.int64]:
     """floor(i * m / n), i = 0..n-1: the events kept when a window of m >= n events is sampled to n."""
     return (np.arange(n, dtype=np.int64) * m) // n
+
+
+@functools.lru_cache(maxsize=64)
+def _sampling(m: int, n: int) -> slice | npt.NDArray[np.int64]:
+    """sample_indices(m, n), computed once per (m, n): a slice when the indices are 0..n-1
+    (a window of N + 1 sampled to N drops its last event), read-only indices otherwise."""
+    idx = sample_indices(m, n)
+    if idx[-1] == n - 1:  # strictly increasing from 0 (m >= n), so 0..n-1
+        return slice(0, n)
+    idx.flags.writeable = False
+    return idx
+
+
+def _wire(a: np.ndarray, name: str) -> bytes:
+    """The column's little-endian bytes (no conversion copy when it is already in the wire's type)."""
+    return a.astype(DTYPES[name], copy=False).tobytes()
 
 
 # The input rules of every SDK (docs/CLIENTS.md, clients/vectors/refusals.json): integer values in
@@ -143,10 +175,10 @@ MAX_T = 2**53 - 1
 RANGES = {"t": (-MAX_T, MAX_T), "x": (0, 0xFFFF), "y": (0, 0xFFFF), "p": (0, 0xFF)}
 
 
-def _columns(
+def _checked(
     t: npt.ArrayLike, x: npt.ArrayLike, y: npt.ArrayLike, p: npt.ArrayLike | None
 ) -> dict[str, np.ndarray]:
-    """The arrays as the wire's integer types, refusing what would not survive the conversion."""
+    """The arrays as given (not copied), refusing what the conversion to the wire's types would change."""
     given = {"t": t, "x": x, "y": y} if p is None else {"t": t, "x": x, "y": y, "p": p}
     out = {}
     for name, values in given.items():
@@ -156,18 +188,26 @@ def _columns(
         lo, hi = RANGES[name]
         if a.size and a.dtype.kind not in "iuf":
             raise ValueError(f"{name}: must hold integers in [{lo}, {hi}], got {a.dtype} values")
-        if a.size:
+        if a.size and not _fits(a, lo, hi):
             if a.dtype.kind == "f":
                 bad = ~np.isfinite(a) | (a != np.floor(a)) | (a < lo) | (a > hi)
             else:
                 bad = (a < lo) | (a > hi)
-            if bad.any():
-                i = int(np.argmax(bad))
-                v = a[i].item()
-                shown = int(v) if isinstance(v, float) and v.is_integer() else v
-                raise ValueError(f"{name}: must hold integers in [{lo}, {hi}], got {shown} at index {i}")
-        out[name] = a.astype(DTYPES[name].newbyteorder("="))
+            i = int(np.argmax(bad))
+            v = a[i].item()
+            shown = int(v) if isinstance(v, float) and v.is_integer() else v
+            raise ValueError(f"{name}: must hold integers in [{lo}, {hi}], got {shown} at index {i}")
+        out[name] = a
     if len({len(a) for a in out.values()}) > 1:
         lengths = ", ".join(f"{k} {len(v)}" for k, v in out.items())
         raise ValueError(f"events: t, x, y (and p) need the same length, got {lengths}")
     return out
+
+
+def _fits(a: np.ndarray, lo: int, hi: int) -> bool:
+    """Every value an integer in [lo, hi]; without a pass over the data when the dtype says so
+    (uint16 x from a camera driver), with two reductions for other integers."""
+    if a.dtype.kind == "f":
+        return bool(np.isfinite(a).all() and (a == np.floor(a)).all() and a.min() >= lo and a.max() <= hi)
+    info = np.iinfo(a.dtype)
+    return (info.min >= lo and info.max <= hi) or (int(a.min()) >= lo and int(a.max()) <= hi)
