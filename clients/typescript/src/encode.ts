@@ -13,20 +13,27 @@ export interface EncodedWindow {
 
 export function encodeWindow(w: Window): EncodedWindow {
   const m = w.t.length;
-  const t = new DataView(new ArrayBuffer(8 * m));
-  const x = new DataView(new ArrayBuffer(2 * m));
-  const y = new DataView(new ArrayBuffer(2 * m));
+  const p = w.p ? m : 0;
+  // One allocation per window (t, x, y, p side by side), written through one DataView.
+  const bytes = new Uint8Array(12 * m + p);
+  const out = new DataView(bytes.buffer);
+  const { t, x, y } = w;
   for (let i = 0; i < m; i++) {
-    t.setBigInt64(8 * i, BigInt(w.t[i]), true);
-    x.setUint16(2 * i, w.x[i], true);
-    y.setUint16(2 * i, w.y[i], true);
+    // int64 as two 32-bit halves: exact for |t| < 2^53, and no BigInt per event.
+    const v = t[i];
+    const hi = Math.floor(v / 0x1_0000_0000);
+    out.setUint32(8 * i, v - hi * 0x1_0000_0000, true);
+    out.setInt32(8 * i + 4, hi, true);
+    out.setUint16(8 * m + 2 * i, x[i], true);
+    out.setUint16(10 * m + 2 * i, y[i], true);
   }
+  if (w.p) bytes.set(w.p, 12 * m);
   return {
     num_events: m,
-    t: new Uint8Array(t.buffer),
-    x: new Uint8Array(x.buffer),
-    y: new Uint8Array(y.buffer),
-    p: w.p ? Uint8Array.from(w.p) : new Uint8Array(0),
+    t: bytes.subarray(0, 8 * m),
+    x: bytes.subarray(8 * m, 10 * m),
+    y: bytes.subarray(10 * m, 12 * m),
+    p: bytes.subarray(12 * m),
     seq: w.seq,
   };
 }

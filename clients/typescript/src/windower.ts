@@ -53,69 +53,92 @@ export class Windower {
 
   /** Append a chunk of events (in time order); return the windows it completes, oldest first. */
   push(chunk: Events): Window[] {
-    const c = columns(chunk);
-    const empty = { t: new Float64Array(0), x: new Uint16Array(0), y: new Uint16Array(0), seq: 0 };
-    const tail = this.tail ?? { ...empty, p: c.p && new Uint8Array(0) };
-    if ((c.p === undefined) !== (tail.p === undefined)) {
+    check(chunk);
+    const tail = this.tail;
+    if (tail && (chunk.p === undefined) !== (tail.p === undefined)) {
       const sent = tail.p ? "with" : "without";
       throw new RangeError(`p: this stream's first chunk came ${sent} polarities; every chunk must do the same`);
     }
+    // One copy of every event (the tail, then the chunk, converted on the way): the windows are
+    // views of it, never of the caller's arrays, which a driver may reuse.
     const all: Window = {
-      t: concat(Float64Array, tail.t, c.t),
-      x: concat(Uint16Array, tail.x, c.x),
-      y: concat(Uint16Array, tail.y, c.y),
-      p: c.p && tail.p ? concat(Uint8Array, tail.p, c.p) : undefined,
+      t: joined(Float64Array, chunk.t, tail?.t),
+      x: joined(Uint16Array, chunk.x, tail?.x),
+      y: joined(Uint16Array, chunk.y, tail?.y),
+      p: chunk.p && joined(Uint8Array, chunk.p, tail?.p),
       seq: 0,
     };
     const count = Math.floor(all.t.length / this.size); // = cut_windows(len(t), n).length
-    const windows: Window[] = [];
-    for (let i = 0; i < count; i++) windows.push(slice(all, i * this.size, (i + 1) * this.size, this.nextSeq++));
-    this.tail = slice(all, count * this.size, all.t.length, 0);
+    const windows: Window[] = new Array(count);
+    for (let i = 0; i < count; i++) windows[i] = view(all, i * this.size, (i + 1) * this.size, this.nextSeq++);
+    this.tail = view(all, count * this.size, all.t.length, 0);
     return windows;
   }
 }
 
-/** A window from arrays of your own, checked like the windower's input. */
+/** A window from arrays of your own, checked like the windower's input (copied: the window owns them). */
 export function makeWindow(events: Events, seq = 0): Window {
-  return { ...columns(events), seq };
+  check(events);
+  const { t, x, y, p } = events;
+  return { t: joined(Float64Array, t), x: joined(Uint16Array, x), y: joined(Uint16Array, y), p: p && joined(Uint8Array, p), seq };
 }
 
 /** floor(i * m / n), i = 0..n-1: the events kept when a window of m >= n events is sampled to n. */
 export function sampleIndices(m: number, n: number): number[] {
-  if (!(n > 0 && n <= m)) throw new RangeError(`n: must be in [1, ${m}] for a window of ${m} events, got ${n}`);
-  // i * m stays far below 2^53 for any window the server takes, so this is exact integer arithmetic.
-  return Array.from({ length: n }, (_, i) => Math.floor((i * m) / n));
+  return Array.from(sampling(m, n));
 }
 
 /** The model's input for a window: float32 [n, 3] of (x px, y px, t us since the first event), row-major. */
 export function relativePoints(w: Window, n: number): Float32Array {
-  const idx = sampleIndices(w.t.length, n);
+  const idx = sampling(w.t.length, n);
+  const { t, x, y } = w;
   const out = new Float32Array(n * 3);
-  const t0 = w.t[idx[0]];
-  idx.forEach((k, i) => {
-    out[3 * i] = w.x[k];
-    out[3 * i + 1] = w.y[k];
-    out[3 * i + 2] = w.t[k] - t0;
-  });
+  const t0 = t[idx[0]];
+  for (let i = 0, o = 0; i < n; i++, o += 3) {
+    const k = idx[i];
+    out[o] = x[k];
+    out[o + 1] = y[k];
+    out[o + 2] = t[k] - t0; // exact in float64 (|t| < 2^53), then one rounding to float32, as numpy does
+  }
   return out;
 }
 
-type Ctor<A> = { new (n: number): A };
+// The indices of the last (m, n) sampled: they depend on nothing else, and a stream's windows all
+// have m = N + 1.
+let lastSampling = { m: 0, n: 0, idx: new Uint32Array(0) };
 
-function concat<A extends Float64Array | Uint16Array | Uint8Array>(C: Ctor<A>, a: A, b: A): A {
-  const out = new C(a.length + b.length);
-  out.set(a);
-  out.set(b, a.length);
+function sampling(m: number, n: number): Uint32Array {
+  if (!(n > 0 && n <= m)) throw new RangeError(`n: must be in [1, ${m}] for a window of ${m} events, got ${n}`);
+  if (lastSampling.m !== m || lastSampling.n !== n) {
+    const idx = new Uint32Array(n);
+    // i * m stays far below 2^53 for any window the server takes, so this is exact integer arithmetic.
+    for (let i = 0; i < n; i++) idx[i] = Math.floor((i * m) / n);
+    lastSampling = { m, n, idx };
+  }
+  return lastSampling.idx;
+}
+
+type Column = Float64Array | Uint16Array | Uint8Array;
+
+/** The values after those held, in a new array of the column's type (set converts them; check has
+ * held them to the type's range, so the conversion is exact). */
+function joined<A extends Column>(C: { new (n: number): A }, values: ArrayLike<number>, held?: A): A {
+  const before = held ? held.length : 0;
+  const out = new C(before + values.length);
+  if (held) out.set(held);
+  out.set(values, before);
   return out;
 }
 
-function slice(w: Window, a: number, b: number, seq: number): Window {
-  return { t: w.t.slice(a, b), x: w.x.slice(a, b), y: w.y.slice(a, b), p: w.p?.slice(a, b), seq };
+function view(w: Window, a: number, b: number, seq: number): Window {
+  return { t: w.t.subarray(a, b), x: w.x.subarray(a, b), y: w.y.subarray(a, b), p: w.p?.subarray(a, b), seq };
 }
 
 // The input rules of every SDK (docs/CLIENTS.md, clients/vectors/refusals.json): integer values in
 // these ranges; t stops at 2^53 - 1 us (285 years), where JavaScript's numbers stop being exact.
 function checked(name: string, values: ArrayLike<number>, min: number, max: number): void {
+  const range = INTEGER_ARRAYS.find(([C]) => values instanceof C);
+  if (range && range[1] >= min && range[2] <= max) return; // the array's type holds only such values
   for (let i = 0; i < values.length; i++) {
     const v = values[i];
     if (!Number.isInteger(v) || v < min || v > max) {
@@ -124,7 +147,17 @@ function checked(name: string, values: ArrayLike<number>, min: number, max: numb
   }
 }
 
-function columns(e: Events): Omit<Window, "seq"> {
+const INTEGER_ARRAYS: [{ new (n: number): ArrayLike<number> }, number, number][] = [
+  [Uint8Array, 0, 0xff],
+  [Uint8ClampedArray, 0, 0xff],
+  [Uint16Array, 0, 0xffff],
+  [Int8Array, -0x80, 0x7f],
+  [Int16Array, -0x8000, 0x7fff],
+  [Int32Array, -0x80000000, 0x7fffffff],
+  [Uint32Array, 0, 0xffffffff],
+];
+
+function check(e: Events): void {
   checked("t", e.t, Number.MIN_SAFE_INTEGER, Number.MAX_SAFE_INTEGER);
   checked("x", e.x, 0, 0xffff);
   checked("y", e.y, 0, 0xffff);
@@ -135,10 +168,4 @@ function columns(e: Events): Omit<Window, "seq"> {
     const got = lengths.map(([k, l]) => `${k} ${l}`).join(", ");
     throw new RangeError(`events: t, x, y (and p) need the same length, got ${got}`);
   }
-  return {
-    t: Float64Array.from(e.t),
-    x: Uint16Array.from(e.x),
-    y: Uint16Array.from(e.y),
-    p: e.p === undefined ? undefined : Uint8Array.from(e.p),
-  };
 }

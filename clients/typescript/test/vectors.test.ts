@@ -4,7 +4,7 @@ import { test } from "node:test";
 import * as assert from "node:assert/strict";
 import { readFileSync } from "node:fs";
 import * as path from "node:path";
-import { Windower, encodeWindow, micros, readEvents, tumLine, relativePoints, sampleIndices, timestampUs, type EventChunk } from "../src";
+import { Windower, encodeWindow, makeWindow, micros, readEvents, tumLine, relativePoints, sampleIndices, timestampUs, type EventChunk } from "../src";
 import { type Case, VECTORS, pushInChunks } from "./support";
 
 const load = (name: string) => JSON.parse(readFileSync(path.join(VECTORS, name), "utf8")).cases;
@@ -79,4 +79,69 @@ test("readEvents reads a fixture file in chunks with the reference's timestamps"
 test("tumLine writes seconds exactly from the microseconds", () => {
   const pose = { seq: 0, timestampUs: 43_000_029, translation: [1, 2, 3.5], quaternion: [0, 0, 0, 1], euler: [0, 0, 0], computeUs: 0, queueUs: 0, batchSize: 1 } as const;
   assert.equal(tumLine({ ...pose, translation: [1, 2, 3.5], quaternion: [0, 0, 0, 1], euler: [0, 0, 0] }), "43.000029 1 2 3.5 0 0 0 1");
+});
+
+const ijrr = () => (load("windows.json") as Case[]).find((c) => c.name === "ijrr-1024")!.events;
+
+test("windows keep their events when the caller refills its buffers (a driver's reused arrays)", () => {
+  const ev = ijrr();
+  const n = 8, chunk = 5;
+  const buf = { t: new Float64Array(chunk), x: new Uint16Array(chunk), y: new Uint16Array(chunk), p: new Uint8Array(chunk) };
+  const windower = new Windower(n);
+  const windows = [];
+  for (let a = 0; a < 50; a += chunk) {
+    for (const k of ["t", "x", "y", "p"] as const) buf[k].set(ev[k]!.slice(a, a + chunk));
+    windows.push(...windower.push(buf));
+  }
+  for (const k of ["t", "x", "y", "p"] as const) buf[k].fill(0);
+  assert.equal(windows.length, 5);
+  assert.equal(windower.pending, 50 - 5 * (n + 1));
+  windows.forEach((w, i) => {
+    const [a, b] = [i * (n + 1), (i + 1) * (n + 1)]; // each spans two chunks: the tail, then the next chunk
+    assert.deepEqual(Array.from(w.t), ev.t.slice(a, b));
+    assert.deepEqual(Array.from(w.x), ev.x.slice(a, b));
+    assert.deepEqual(Array.from(w.p!), ev.p!.slice(a, b));
+  });
+});
+
+test("relativePoints of any window length: floor(i * M / N), the indices kept per (M, N) in turn", () => {
+  const ev = ijrr();
+  for (let round = 0; round < 2; round++) {
+    for (const [m, n] of [[1025, 1024], [3000, 1024], [1025, 1024], [2000, 7], [9, 8], [1, 1]]) {
+      const w = makeWindow({ t: ev.t.slice(0, m), x: ev.x.slice(0, m), y: ev.y.slice(0, m) });
+      const idx = sampleIndices(m, n); // held to the vectors above
+      const want = idx.flatMap((k) => [w.x[k], w.y[k], Math.fround(w.t[k] - w.t[idx[0]])]);
+      const got = relativePoints(w, n);
+      assert.deepEqual(Array.from(got), want, `m = ${m}, n = ${n}`);
+      got.fill(-1); // the caller's to change: the next call is unaffected
+      assert.deepEqual(Array.from(relativePoints(w, n)), want);
+    }
+  }
+});
+
+test("encodeWindow writes t as int64 little-endian exactly, negative and at +-(2^53 - 1) too", () => {
+  const t = [-(2 ** 53 - 1), -(2 ** 32) - 1, -(2 ** 32), -1, 0, 1, 2 ** 31, 2 ** 32 - 1, 2 ** 32, 2 ** 53 - 1];
+  const e = encodeWindow(makeWindow({ t, x: t.map((_, i) => 65535 - i), y: t.map((_, i) => i) }));
+  const want = new DataView(new ArrayBuffer(8 * t.length));
+  t.forEach((v, i) => want.setBigInt64(8 * i, BigInt(v), true));
+  assert.equal(hex(e.t), hex(new Uint8Array(want.buffer)));
+  assert.equal(hex(e.x), Buffer.from(Uint16Array.from(t, (_, i) => 65535 - i).buffer).toString("hex"));
+  assert.equal(e.p.length, 0);
+});
+
+test("every array type gives the same windows; values outside a field's range are refused in any type", () => {
+  const ev = ijrr();
+  const bytes = (ws: ReturnType<Windower["push"]>) => ws.map((w) => Object.values(encodeWindow(w)).map(String).join());
+  const want = bytes(new Windower(16).push(ev));
+  const typed = { t: Float64Array.from(ev.t), x: Int32Array.from(ev.x), y: Uint16Array.from(ev.y), p: Uint8Array.from(ev.p!) };
+  assert.deepEqual(bytes(new Windower(16).push(typed)), want);
+  const other = { t: ev.t, x: Uint32Array.from(ev.x), y: Float32Array.from(ev.y), p: Uint16Array.from(ev.p!) };
+  assert.deepEqual(bytes(new Windower(16).push(other)), want);
+  assert.throws(() => new Windower(4).push({ t: [1, 2], x: Int32Array.of(0, -1), y: [0, 0] }), {
+    message: "x: must hold integers in [0, 65535], got -1 at index 1",
+  });
+  assert.throws(() => new Windower(4).push({ t: [1, 2], x: [0, 0], y: Uint32Array.of(0, 70000) }), {
+    message: "y: must hold integers in [0, 65535], got 70000 at index 1",
+  });
+  assert.throws(() => new Windower(4).push({ t: Float64Array.of(1, 2.5), x: [0, 0], y: [0, 0] }), /^RangeError: t: must hold integers .* got 2.5 at index 1$/);
 });
