@@ -18,7 +18,9 @@ from __future__ import annotations
 import asyncio
 import logging
 import multiprocessing
+import multiprocessing.connection
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -30,6 +32,19 @@ log = logging.getLogger("pepnet.server")
 T = TypeVar("T")
 # the modules whose parse functions the workers run: imported once, in the forkserver
 PRELOAD = ["pepnet.server.rest", "pepnet.server.oip"]
+
+
+def _exit_with_the_server() -> None:
+    """In each worker: exit when the server does. A worker holds both ends of its job queue and the
+    forkserver's lifeline, so without this a killed server (SIGKILL) would leave both behind."""
+    server = multiprocessing.parent_process()
+    assert server is not None
+
+    def watch() -> None:
+        multiprocessing.connection.wait([server.sentinel])
+        os._exit(0)
+
+    threading.Thread(target=watch, name="pepnet-parse-watch", daemon=True).start()
 
 
 def _context() -> multiprocessing.context.BaseContext:
@@ -49,7 +64,7 @@ class ParsePool:
         self._slots = asyncio.Semaphore(workers)
 
     def _new(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(self.workers, mp_context=self._context)
+        return ProcessPoolExecutor(self.workers, self._context, _exit_with_the_server)
 
     async def start(self) -> None:
         """Start the workers now (the forkserver imports the server's modules: about a second),

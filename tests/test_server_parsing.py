@@ -11,12 +11,22 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
 import orjson
 import pytest
-from server_support import ServerThread, metric, pose_array, real_windows, window_json, window_message
+from server_support import (
+    ServerThread,
+    metric,
+    pose_array,
+    real_windows,
+    serve_process,
+    tiny_model,
+    window_json,
+    window_message,
+)
 
 from pepnet.server import rest
 from pepnet.server.core import ServeError
@@ -143,3 +153,37 @@ def test_a_parser_process_that_died_idle_is_replaced_before_the_next_body():
             pool.close()
 
     asyncio.run(main())
+
+
+def descendants(pid: int) -> set[int]:
+    """The processes below `pid` (children, theirs, ...), from /proc."""
+    parents = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parents[int(stat.parent.name)] = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError):
+            continue  # gone meanwhile
+    found, todo = set(), [pid]
+    while todo:
+        above = todo.pop()
+        kids = [p for p, parent in parents.items() if parent == above]
+        found.update(kids)
+        todo += kids
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads /proc")
+def test_a_killed_server_leaves_no_parser_process_behind():
+    server = serve_process("--model", str(tiny_model()))
+    try:
+        server.wait_for("ready")
+        below = descendants(server.proc.pid)  # the forkserver, its worker, the resource tracker
+        assert len(below) >= 2, below
+        server.proc.kill()  # no drain, no shutdown of the pool
+        server.proc.wait(10)
+        deadline = time.monotonic() + 30
+        while (left := [p for p in below if Path(f"/proc/{p}").exists()]) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not left, [Path(f"/proc/{p}/cmdline").read_bytes()[:80] for p in left]
+    finally:
+        server.close()
