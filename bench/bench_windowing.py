@@ -102,7 +102,7 @@ def timed(fn: Callable[[], object], runs: list[float]) -> None:
 
 
 def python_rows(ev: Events, chunk: int, repeats: int) -> dict[str, Row]:
-    from tonic.slicers import SliceByEventCount
+    from tonic.slicers import SliceByEventCount  # type: ignore[import-not-found]
 
     total = len(ev["t"])
     bounds = [(a, min(a + chunk, total)) for a in range(0, total, chunk)]
@@ -145,7 +145,11 @@ def python_rows(ev: Events, chunk: int, repeats: int) -> dict[str, Row]:
     windows = Windower(N).push(*(ev[k][: 500 * SIZE] for k in "txyp"))  # for the per-window timings
 
     def each(fn: Callable[[Window], object]) -> Callable[[], None]:
-        return lambda: [fn(w) for w in windows] and None
+        def run() -> None:
+            for w in windows:
+                fn(w)
+
+        return run
 
     windower = Windower(N)
     first = [w for c in chunks[:3] for w in windower.push(*c)]  # windows 97, 195: across chunks
@@ -247,7 +251,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     try:
-        import tonic  # noqa: F401
+        import tonic  # type: ignore[import-not-found]  # noqa: F401
     except ImportError:
         sys.exit("tonic is not installed (pip install tonic): it is the baseline of every row")
     ev = stream(args.events)
