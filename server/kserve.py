@@ -28,6 +28,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool
 from pepnet import __version__
 from pepnet.export.metadata import INPUT, OUTPUTS
 from pepnet.server import kserve_predict_v2_pb2 as kpb
+from pepnet.server.batcher import output_tensors
 from pepnet.server.core import Call, ServeError, invalid
 from pepnet.server.engine import Engine, State, wait_all
 from pepnet.server.grpc_calls import lenient, refuse_malformed, unary
@@ -178,11 +179,7 @@ class KServeServicer:
                 deadline = engine.deadline(context.time_remaining())
                 results = await wait_all(engine.submit_points(list(events), deadline), deadline)
             call.windows = len(results)
-            outputs = {
-                "translation": np.stack([r.translation for r in results]),
-                "quaternion": np.stack([r.quaternion for r in results]),
-                "euler": np.stack([r.euler for r in results]),
-            }
+            outputs = output_tensors(results)
             return infer_response(request, self.name, outputs, raw)
 
         return await unary(self.engine.core, "ModelInfer", context, work)

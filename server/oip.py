@@ -21,6 +21,7 @@ from pydantic import ValidationError
 
 from pepnet import __version__
 from pepnet.export.metadata import INPUT, OUTPUTS
+from pepnet.server.batcher import output_tensors
 from pepnet.server.core import ServeError, invalid
 from pepnet.server.engine import Engine, State, wait_all
 from pepnet.server.httputil import BodyReader, json_response, unless_disconnected
@@ -167,11 +168,7 @@ def oip_router(engine: Engine, bodies: BodyReader) -> APIRouter:
             waiting = wait_all(engine.submit_points(list(events), deadline), deadline)
             results = await unless_disconnected(request, waiting)
         request.state.call.windows = len(results)
-        outputs = {
-            "translation": np.stack([r.translation for r in results]),
-            "quaternion": np.stack([r.quaternion for r in results]),
-            "euler": np.stack([r.euler for r in results]),
-        }
+        outputs = output_tensors(results)
         return infer_response(parsed, name, outputs)
 
     return router

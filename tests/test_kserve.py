@@ -98,7 +98,7 @@ def test_typed_contents_in_typed_contents_out(server):
     with grpc.insecure_channel(server.target) as channel:
         reply = service_pb2_grpc.GRPCInferenceServiceStub(channel).ModelInfer(request, timeout=30)
     assert not reply.raw_output_contents
-    assert [o.name for o in reply.outputs] == OUTPUTS  # a pose's order
+    assert [o.name for o in reply.outputs] == list(CONTRACT)  # the order the model metadata lists
     by_name = {o.name: np.array(o.contents.fp32_contents).reshape(list(o.shape)) for o in reply.outputs}
     got = np.concatenate([by_name[k] for k in OUTPUTS], axis=1)
     np.testing.assert_allclose(got, direct(windows), atol=1e-5)

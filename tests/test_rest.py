@@ -19,6 +19,7 @@ from server_support import (
 )
 
 from pepnet.events import relative_points
+from pepnet.export.metadata import OUTPUTS
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 
 MAX_EVENTS = 4096
@@ -288,11 +289,10 @@ def test_v2_infer_checks_the_points(client):
     assert r.status_code == 400 and "[0, 240)" in r.json()["error"]
     body["inputs"][0]["data"] = events.ravel().tolist()
     r = client.post("/v2/models/pepnet/infer", json=body)
-    assert r.status_code == 200 and [o["name"] for o in r.json()["outputs"]] == [
-        "translation",
-        "quaternion",
-        "euler",
-    ]  # a pose's order, whatever the order of the model file's outputs
+    metadata = client.get("/v2/models/pepnet").json()["outputs"]
+    # the answer lists the outputs as the model metadata does: the model-file contract's order
+    assert r.status_code == 200 and [o["name"] for o in r.json()["outputs"]] == list(OUTPUTS)
+    assert [o["name"] for o in metadata] == list(OUTPUTS)
 
 
 def test_still_serving_after_all_the_bad_input(client):
