@@ -255,8 +255,8 @@ def benchmark_protocol(
         if report_only:
             result = protocol.report(Path(out) / split)
         else:
-            options = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling}
-            options["arch"] = dict(_key_value(a, "arch") for a in arch or [])
+            changes = dict(_key_value(a, "arch") for a in arch or [])
+            options = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling, "arch": changes}
             result = protocol.run(benchmark, out, models, split, epochs, only, windows, **options)
         # the table shows the models named (and the references); a report of all of them otherwise
         shown = [m for m in models if m in result]
