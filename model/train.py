@@ -75,7 +75,8 @@ class TrainConfig:
     weight_decay: float = 1e-4
     alpha: float = 0.5
     beta: float = 0.5
-    seed: int = 0
+    seed: int = 0  # the split, and the training run unless init_seed is given
+    init_seed: int | None = None  # weights, batch order, draws and dropout alone: run-to-run spread
     num_workers: int = 0
     threads: int | None = None  # torch threads per process; None leaves torch's default
     device: str = "auto"  # auto, cpu or cuda
@@ -99,6 +100,10 @@ class TrainConfig:
                 raise ValueError(f"{name}: must be at least 1, got {getattr(self, name)}")
         if self.batch_size < 2:
             raise ValueError("batch_size: BatchNorm needs at least 2 windows per batch")
+
+    @property
+    def run_seed(self) -> int:
+        return self.seed if self.init_seed is None else self.init_seed
 
     @classmethod
     def from_toml(cls, path: str | Path, **overrides: object) -> TrainConfig:
@@ -342,7 +347,7 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
     """Windows and their parts, the network, its optimiser and schedule (resumed if asked), the loaders."""
     splits = prepare_sequences(cfg)
     stats = label_stats(splits)
-    seed_everything(cfg.seed)  # the same initial weights in every process
+    seed_everything(cfg.run_seed)  # the same initial weights in every process
     network = networks.create(cfg.model, splits[0].sequence.sensor, cfg.num_points, cfg.arch).to(procs.device)
     attach_samples(network, splits)
     # fused: one kernel per step for all parameters instead of a dozen per tensor
@@ -360,12 +365,12 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
             network, device_ids=[procs.device] if procs.device.type == "cuda" else None
         )
     parts = [
-        window_dataset(network, s, "train", training=True, seed=cfg.seed + k, sampling=cfg.sampling)
+        window_dataset(network, s, "train", training=True, seed=cfg.run_seed + k, sampling=cfg.sampling)
         for k, s in enumerate(splits)
     ]
     train_set: ConcatDataset = ConcatDataset(parts)
     sampler: DistributedSampler = DistributedSampler(
-        train_set, procs.world, procs.rank, shuffle=True, seed=cfg.seed
+        train_set, procs.world, procs.rank, shuffle=True, seed=cfg.run_seed
     )
     batch = min(cfg.batch_size, len(sampler))
     if batch < 2:
@@ -396,7 +401,7 @@ def fit_epoch(run: Run, epoch: int) -> dict:
     run.sampler.set_epoch(epoch)
     for part in run.parts:
         part.set_epoch(epoch)  # fresh random draws of N events, reproducible
-    torch.manual_seed(cfg.seed * 1000 + epoch)  # dropout: the same per epoch, resumed or not
+    torch.manual_seed(cfg.run_seed * 1000 + epoch)  # dropout: the same per epoch, resumed or not
     record = {"epoch": epoch, "lr": run.optimiser.param_groups[0]["lr"]}
     record |= _train_epoch(
         run.model,

@@ -243,6 +243,10 @@ def benchmark_protocol(
     windows: Annotated[
         str, typer.Option(help="pose (one per ground-truth pose) or stream (consecutive; ablation).")
     ] = "pose",
+    init_seed: Annotated[
+        int | None,
+        typer.Option(help="Seed of the weights and batches alone (same split): run-to-run spread."),
+    ] = None,
     report_only: Annotated[bool, typer.Option(help="Only print the table of what is finished.")] = False,
     plots: Annotated[str | None, typer.Option(help="Write learning curves per sequence here.")] = None,
 ) -> None:
@@ -257,6 +261,7 @@ def benchmark_protocol(
         else:
             changes = dict(_key_value(a, "arch") for a in arch or [])
             options = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling, "arch": changes}
+            options["init_seed"] = init_seed
             result = protocol.run(benchmark, out, models, split, epochs, only, windows, **options)
         # the table shows the models named (and the references); a report of all of them otherwise
         shown = [m for m in models if m in result]

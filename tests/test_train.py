@@ -76,6 +76,27 @@ def test_resumed_training_equals_uninterrupted_training(tmp_path: Path) -> None:
         torch.testing.assert_close(resumed.state_dict()[k], v, rtol=0, atol=0, msg=k)
 
 
+def test_init_seed_changes_the_run_but_not_the_split(tmp_path: Path) -> None:
+    """Run-to-run spread is measured on the same test windows: init_seed moves weights, not windows."""
+    seq = [str(tiny_sequence())]
+
+    def run(name: str, init_seed: int | None) -> torch.nn.Module:
+        cfg = TrainConfig(sequences=seq, out=str(tmp_path / name), model="baseline", epochs=1, **SMALL)
+        return train(TrainConfig(**{**cfg.__dict__, "init_seed": init_seed}))
+
+    default, other, again = run("a", None), run("b", 1), run("c", 1)
+    summaries = [load_checkpoint(tmp_path / n / "last.pt").data_summary for n in "abc"]
+    assert summaries[0] == summaries[1] == summaries[2]  # the same split and test windows
+    moved = [
+        k
+        for k, v in default.state_dict().items()
+        if v.is_floating_point() and not torch.equal(v, other.state_dict()[k])
+    ]
+    assert moved  # other initial weights
+    for k, v in other.state_dict().items():
+        torch.testing.assert_close(again.state_dict()[k], v, rtol=0, atol=0, msg=k)
+
+
 def test_baseline_fits_its_training_windows(tmp_path: Path) -> None:
     cfg = TrainConfig(sequences=[str(tiny_sequence())], out=str(tmp_path / "b"), model="baseline", epochs=12,
                       lr=3e-3, **SMALL)  # fmt: skip
