@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv install lint mypy-tree typecheck test run bench proto clean clients-setup clients-test clients-python demo
+.PHONY: venv install lint mypy-tree typecheck test run bench proto clean clients-setup clients-test clients-python clients-cpp demo
 
 venv: $(BIN)/python
 $(BIN)/python:
@@ -31,7 +31,7 @@ typecheck: install mypy-tree
 	MYPYPATH=$(MYPY_TREE):$(CURDIR)/clients/python/src $(BIN)/mypy -p pepnet
 	$(BIN)/mypy clients/python/src
 
-test: lint typecheck clients-setup
+test: lint typecheck clients-setup clients-cpp
 	$(BIN)/pytest
 
 run: install
@@ -68,9 +68,20 @@ clients-python: $(VENV)/.client-installed
 demo: install clients-python
 	$(BIN)/pepnet demo --out demo
 
-clients-test: install clients-setup
+# The C++ SDK (clients/cpp, docs/CLIENTS.md): configure build/cpp once, build, and run ctest (the vectors,
+# the checks, the reader, find_package from an install). pytest's tests/test_client_cpp.py then runs
+# its tests against real servers. Needs Debian's gRPC, protobuf, GoogleTest and nlohmann-json (.ci/run).
+CPP_BUILD := build/cpp
+$(CPP_BUILD)/build.ninja:
+	cmake -S clients/cpp -B $(CPP_BUILD) -G Ninja -DCMAKE_BUILD_TYPE=Release
+clients-cpp: $(CPP_BUILD)/build.ninja
+	cmake --build $(CPP_BUILD)
+	ctest --test-dir $(CPP_BUILD) --output-on-failure
+
+clients-test: install clients-setup clients-cpp
 	cd $(TS) && npm test
-	$(BIN)/pytest tests/test_client_vectors.py tests/test_client_python.py tests/test_client_typescript.py
+	$(BIN)/pytest tests/test_client_vectors.py tests/test_client_python.py tests/test_client_typescript.py \
+		tests/test_client_cpp.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

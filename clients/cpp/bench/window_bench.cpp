@@ -13,11 +13,16 @@
 // encoding every window to the wire's EventWindow (pepnet::encode). The best of REPEATS (default 3)
 // of each is printed as one JSON line:
 //   {"events": M, "chunk": CHUNK, "n": N, "windows": W, "repeats": R, "copy_meps": ..., "push_meps": ...,
-//    "push_and_sample_meps": ..., "encode_us_per_window": ..., "checksum": ...}
+//    "push_and_sample_meps": ..., "encode_us_per_window": ..., "checksum": ...,
+//    "cpu": {"copy_meps": ..., "push_meps": ..., "push_and_sample_meps": ..., "encode_us_per_window": ...}}
 // meps: million events per second; checksum: the sum of every window's last sampled t (us since its
-// first event), the same in every SDK for the same stream.
+// first event), the same in every SDK for the same stream. "cpu" holds the same measures in the
+// thread's CPU time: equal to the wall clock on an idle machine, and on a shared one (where other
+// processes hold the cores) the honest measure of the work done.
 #include <pepnet_client/client.hpp>
 #include <pepnet_client/windower.hpp>
+
+#include <time.h>
 
 #include <algorithm>
 #include <chrono>
@@ -31,6 +36,23 @@
 namespace {
 
 using Clock = std::chrono::steady_clock;
+
+double cpu_now() {
+  timespec ts;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return ts.tv_sec + ts.tv_nsec * 1e-9;
+}
+
+// Seconds on the wall clock and on the thread's CPU clock; best() keeps the smallest of each.
+struct Seconds {
+  double wall = 1e300, cpu = 1e300;
+  void best(const Seconds& o) { wall = std::min(wall, o.wall), cpu = std::min(cpu, o.cpu); }
+};
+struct Stopwatch {
+  Clock::time_point wall = Clock::now();
+  double cpu = cpu_now();
+  Seconds elapsed() const { return {std::chrono::duration<double>(Clock::now() - wall).count(), cpu_now() - cpu}; }
+};
 
 struct Stream {
   std::vector<int64_t> t;
@@ -55,8 +77,8 @@ Stream load(const char* path) {
 
 // Pushes the stream in chunks; on_window(w) for every window. The seconds it took.
 template <class F>
-double run(const Stream& s, std::size_t chunk, std::size_t n, F&& on_window) {
-  const auto start = Clock::now();
+Seconds run(const Stream& s, std::size_t chunk, std::size_t n, F&& on_window) {
+  const Stopwatch clock;
   pepnet::Windower windower(n);
   const std::size_t m = s.t.size();
   for (std::size_t at = 0; at < m; at += chunk) {
@@ -65,13 +87,13 @@ double run(const Stream& s, std::size_t chunk, std::size_t n, F&& on_window) {
                                                  pepnet::view(s.y.data() + at, k), pepnet::view(s.p.data() + at, k)))
       on_window(w);
   }
-  return std::chrono::duration<double>(Clock::now() - start).count();
+  return clock.elapsed();
 }
 
 // The baseline: the chunks' bytes copied into one buffer of a chunk's size. The seconds it took.
-double copy(const Stream& s, std::size_t chunk) {
+Seconds copy(const Stream& s, std::size_t chunk) {
   std::vector<char> buf(13 * chunk);
-  const auto start = Clock::now();
+  const Stopwatch clock;
   const std::size_t m = s.t.size();
   for (std::size_t at = 0; at < m; at += chunk) {
     const std::size_t k = std::min(chunk, m - at);
@@ -81,7 +103,7 @@ double copy(const Stream& s, std::size_t chunk) {
     std::memcpy(buf.data() + 12 * k, s.p.data() + at, k);
     asm volatile("" : : "r"(buf.data()) : "memory");  // the copies count
   }
-  return std::chrono::duration<double>(Clock::now() - start).count();
+  return clock.elapsed();
 }
 
 }  // namespace
@@ -101,31 +123,33 @@ int main(int argc, char** argv) {
     const int repeats = argc == 5 ? std::stoi(argv[4]) : 3;
     if (chunk < 1 || n < 1 || repeats < 1) throw std::invalid_argument("CHUNK, N and REPEATS must be at least 1");
     std::vector<float> points(3 * n);
-    double copied = 1e300, push = 1e300, sample = 1e300, encode = 1e300, checksum = 0;
+    Seconds copied, push, sample, encode;
+    double checksum = 0;
     std::size_t windows = 0, bytes = 0;
     for (int r = 0; r < repeats; ++r) {
-      copied = std::min(copied, copy(s, chunk));
+      copied.best(copy(s, chunk));
       windows = 0;
-      push = std::min(push, run(s, chunk, n, [&](const pepnet::Window&) { ++windows; }));
+      push.best(run(s, chunk, n, [&](const pepnet::Window&) { ++windows; }));
       checksum = 0;
-      sample = std::min(sample, run(s, chunk, n, [&](const pepnet::Window& w) {
-                          pepnet::relative_points(w, n, points.data());
-                          checksum += points[3 * n - 1];
-                        }));
+      sample.best(run(s, chunk, n, [&](const pepnet::Window& w) {
+        pepnet::relative_points(w, n, points.data());
+        checksum += points[3 * n - 1];
+      }));
       // encoding alone: the windows are cut first, outside the clock
       std::vector<pepnet::Window> all;
       run(s, chunk, n, [&](const pepnet::Window& w) { all.push_back(w); });
-      const auto start = Clock::now();
+      const Stopwatch clock;
       for (const pepnet::Window& w : all) bytes += pepnet::encode(w).t().size();
-      encode = std::min(encode, std::chrono::duration<double>(Clock::now() - start).count());
+      encode.best(clock.elapsed());
     }
-    const double m = static_cast<double>(s.t.size());
+    const double m = static_cast<double>(s.t.size()) / 1e6, per_window = windows ? 1e6 / windows : 0.0;
     std::printf(
         "{\"events\": %zu, \"chunk\": %zu, \"n\": %zu, \"windows\": %zu, \"repeats\": %d, \"copy_meps\": %.1f, "
-        "\"push_meps\": %.1f, "
-        "\"push_and_sample_meps\": %.1f, \"encode_us_per_window\": %.3f, \"checksum\": %.17g}\n",
-        s.t.size(), chunk, n, windows, repeats, m / copied / 1e6, m / push / 1e6, m / sample / 1e6,
-        windows ? encode / windows * 1e6 : 0.0, checksum);
+        "\"push_meps\": %.1f, \"push_and_sample_meps\": %.1f, \"encode_us_per_window\": %.3f, \"checksum\": %.17g, "
+        "\"cpu\": {\"copy_meps\": %.1f, \"push_meps\": %.1f, \"push_and_sample_meps\": %.1f, "
+        "\"encode_us_per_window\": %.3f}}\n",
+        s.t.size(), chunk, n, windows, repeats, m / copied.wall, m / push.wall, m / sample.wall, encode.wall * per_window,
+        checksum, m / copied.cpu, m / push.cpu, m / sample.cpu, encode.cpu * per_window);
     return bytes == 0 && windows > 0 ? 1 : 0;  // `bytes` keeps the encoding from being optimised away
   } catch (const std::exception& err) {
     std::cerr << "error: " << err.what() << "\n";

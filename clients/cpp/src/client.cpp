@@ -55,8 +55,6 @@ PoseClient::PoseClient(std::string target, ClientOptions options)
   stub_ = v1::PoseService::NewStub(channel_);
 }
 
-PoseClient::~PoseClient() = default;
-
 // call(context) again after a busy or not-ready answer while retries and time remain: after the
 // server's retry-after hint, or a jittered exponential backoff, within the call's deadline.
 template <class Reply, class Call>

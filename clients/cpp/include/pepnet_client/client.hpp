@@ -29,7 +29,6 @@ v1::EventWindow encode(const Window& w);
 class PoseClient {
  public:
   explicit PoseClient(std::string target, ClientOptions options = {});
-  ~PoseClient();
 
   // One pose per window, in order (an empty list: no call).
   std::vector<Pose> predict(const std::vector<Window>& windows);

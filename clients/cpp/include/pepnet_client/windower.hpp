@@ -93,7 +93,7 @@ bool outside(V v, int64_t lo, int64_t hi) {
     // !(a <= b) is also true for NaN
     return !(std::isfinite(v) && v == std::floor(v) && v >= static_cast<V>(lo) && v <= static_cast<V>(hi));
   } else if constexpr (std::is_signed_v<V>) {
-    return static_cast<long long>(v) < lo || static_cast<long long>(v) > hi;
+    return (static_cast<long long>(v) < lo) | (static_cast<long long>(v) > hi);  // | : no branch
   } else {
     return static_cast<unsigned long long>(v) > static_cast<unsigned long long>(hi);  // lo <= 0 here
   }
@@ -153,15 +153,20 @@ struct NoPolarity {
 }  // namespace detail
 
 // Calls f(i, k) for i = 0..n-1 with k = floor(i * m / n): the events kept when a window of m >= n
-// events is sampled to n. Incremental (no division per point), the same integers as the rule.
+// events is sampled to n. No division per point: k advances by m / n, and by one more each time
+// the remainder carries; between carries the inner loop is a plain strided loop the compiler
+// unrolls (for the usual m = n + 1 there is no carry at all: k = i).
 template <class F>
 void for_each_sample(std::size_t m, std::size_t n, F&& f) {
   const std::size_t step = m / n, rest = m % n;
-  std::size_t k = 0, carry = 0;  // k = floor(i * m / n), carry = (i * m) mod n
-  for (std::size_t i = 0; i < n; ++i) {
-    f(i, k);
-    k += step;
-    carry += rest;
+  std::size_t i = 0, k = 0, carry = 0;  // k = floor(i * m / n), carry = (i * m) mod n
+  while (i < n) {
+    // points before the next carry: the smallest j with carry + j * rest >= n, at most n - i
+    const std::size_t run = rest == 0 ? n - i : std::min(n - i, (n - carry + rest - 1) / rest);
+    for (std::size_t j = 0; j < run; ++j) f(i + j, k + j * step);
+    i += run;
+    k += run * step;
+    carry += run * rest;
     if (carry >= n) {
       carry -= n;
       ++k;
@@ -242,6 +247,7 @@ class Windower {
     }
     std::vector<Window> done;
     const std::size_t count = std::size(t), size = n_ + 1;
+    done.reserve((current_.size() + count) / size);
     for (std::size_t at = 0; at < count;) {
       const std::size_t take = std::min(size - current_.size(), count - at);
       detail::append(current_.t, std::data(t) + at, take);
