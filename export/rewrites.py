@@ -47,7 +47,7 @@ def fold_batchnorm(model: PEPNet) -> PEPNet:
 
 
 class PortableStage(nn.Module):
-    """Stage.forward (GeometricAffine, transfer, blocks, pool) without a centroid broadcast into a Concat.
+    """Stage.forward (GeometricAffine, transfer, blocks, pool) in fewer, more portable operators.
 
     PyTorch's graph concatenates the standardised neighbours with the centroid
     expanded over K and multiplies the result by the transfer weights; tract
@@ -55,6 +55,11 @@ class PortableStage(nn.Module):
     two products, W_o offsets + W_c centre, the second once per centroid and
     broadcast over K (K times fewer multiplications for that half); without a
     transfer, the centroid rows are gathered K times, as the Expand did.
+
+    The blocks run on 2-D [rows, channels] views (reshapes to constant shapes,
+    -1 for the batch): every Linear is then one Gemm with its bias, which
+    onnxruntime fuses with the ReLU after it, instead of a MatMul, an Add and a
+    ReLU, each a pass over the [B, S, K, D] tensor.
     """
 
     def __init__(self, stage: Stage):
@@ -64,23 +69,25 @@ class PortableStage(nn.Module):
     def forward(
         self, feats: torch.Tensor, centre_idx: torch.Tensor, neighbours: torch.Tensor
     ) -> torch.Tensor:
-        s, k = self.stage, neighbours.shape[-1]
+        st = self.stage
+        s, k, c = st.centroids, st.k, st.affine.alpha.numel()  # Python ints: constant shapes in the graph
+        d = 2 * c if st.transfer is None else st.transfer.out_features
         grouped, centre = gather_points(feats, neighbours), gather_points(feats, centre_idx)
         b = grouped.shape[0]
         offsets = grouped - centre.unsqueeze(2)  # GeometricAffine.forward, up to its Concat
         std = offsets.reshape(b, -1).std(dim=-1).reshape(b, 1, 1, 1)
-        offsets = torch.addcmul(s.affine.beta, offsets, s.affine.alpha / (std + 1e-5))
-        if s.transfer is not None:
-            assert isinstance(s.transfer, nn.Linear)  # folded
-            c = offsets.shape[-1]
-            w = s.transfer.weight
-            x = F.linear(offsets, w[:, :c], s.transfer.bias) + F.linear(centre, w[:, c:]).unsqueeze(2)
-            x = F.relu(x)
+        offsets = torch.addcmul(st.affine.beta, offsets, st.affine.alpha / (std + 1e-5)).reshape(-1, c)
+        if st.transfer is not None:
+            assert isinstance(st.transfer, nn.Linear)  # folded
+            w = st.transfer.weight
+            x = F.linear(offsets, w[:, :c], st.transfer.bias).reshape(-1, k, d)
+            x = F.relu(x + F.linear(centre.reshape(-1, c), w[:, c:]).unsqueeze(1)).reshape(-1, d)
         else:
-            x = torch.cat([offsets, gather_points(feats, centre_idx.unsqueeze(-1).expand(-1, -1, k))], dim=-1)
-        x = s.local(x)
-        x, _ = s.pool(x)  # over the K neighbours
-        return s.glob(x)
+            repeated = gather_points(feats, centre_idx.unsqueeze(-1).expand(-1, -1, k)).reshape(-1, c)
+            x = torch.cat([offsets, repeated], dim=-1)
+        x = st.local(x)  # [B * S * K, D]
+        x, _ = st.pool(x.reshape(-1, k, d))  # over the K neighbours: [B * S, D]
+        return st.glob(x).reshape(-1, s, d)
 
 
 def export_copy(model: PEPNet) -> PEPNet:
