@@ -23,6 +23,9 @@ random initialisation (latency does not depend on the weights).
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -45,6 +48,11 @@ from pepnet.model.info import count_macs
 from pepnet.model.pepnet import build
 
 IJRR = Path(__file__).parent.parent / "tests" / "fixtures" / "ijrr"
+RUNTIMES = Path(__file__).parent.parent / "tests" / "runtimes"
+BATCHES = (1, 8, 32)  # per-window cost against the batch: the server's default maximum batch follows it
+sys.path.insert(
+    0, str(RUNTIMES.parent)
+)  # tests/runtimes/run_ort.py runs the oldest onnxruntime, as in the test
 console = Console(width=150)
 
 
@@ -60,13 +68,23 @@ def ijrr_windows(n: int) -> np.ndarray:
 
 def timed(fn, repeats: int) -> float:
     """Median seconds of fn() after two warm-up calls."""
+    return timed_cpu(fn, repeats)[0]
+
+
+def timed_cpu(fn, repeats: int) -> tuple[float, float]:
+    """Median wall-clock and CPU seconds of fn() after two warm-up calls.
+
+    The CPU time is this process's (every thread): on a machine that other work keeps busy, it is
+    what the run itself costs, while the wall clock also counts the time the scheduler gave to others.
+    """
     fn(), fn()
     samples = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         fn()
-        samples.append(time.perf_counter() - start)
-    return float(np.median(samples))
+        samples.append((time.perf_counter() - start, time.process_time() - cpu))
+    wall, used = zip(*samples, strict=True)
+    return float(np.median(wall)), float(np.median(used))
 
 
 def session(model: str | bytes, threads: int) -> ort.InferenceSession:
@@ -92,37 +110,36 @@ def fp16_model(path: Path) -> onnx.ModelProto:
     return float16.convert_float_to_float16(model, keep_io_types=True, node_block_list=front)
 
 
-def interleaved(sessions: dict[str, ort.InferenceSession], x: np.ndarray, repeats: int) -> dict[str, float]:
-    """Median seconds per run of each session, alternating between them so that load changes hit all alike."""
-    samples: dict[str, list[float]] = {name: [] for name in sessions}
+def interleaved(
+    sessions: dict[str, ort.InferenceSession], x: np.ndarray, repeats: int
+) -> dict[str, tuple[float, float]]:
+    """Median wall-clock and CPU seconds per run of each session, alternating between them so that load
+    changes hit all alike."""
+    samples: dict[str, list[tuple[float, float]]] = {name: [] for name in sessions}
     for s in sessions.values():
         s.run(None, {"events": x})
     for _ in range(repeats):
         for name, s in sessions.items():
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             s.run(None, {"events": x})
-            samples[name].append(time.perf_counter() - start)
-    return {name: float(np.median(t)) for name, t in samples.items()}
+            samples[name].append((time.perf_counter() - start, time.process_time() - cpu))
+    return {name: tuple(float(np.median(c)) for c in zip(*t, strict=True)) for name, t in samples.items()}  # type: ignore[misc]
 
 
 def bench_baseline(variant: str, current: Path, baseline: Path, windows: np.ndarray, repeats: int) -> None:
     table = Table(title=f"{variant}: current export against {baseline.name} (1 thread, interleaved)")
-    for col in ["B", "baseline ms/window", "current ms/window", "speed-up"]:
+    for col in ["B", "baseline ms/window", "current", "speed-up", "CPU ms: baseline", "current", "speed-up"]:
         table.add_column(col, justify="right")
     sessions = {"baseline": session(str(baseline), 1), "current": session(str(current), 1)}
-    for batch in (1, 32):
+    for batch in BATCHES:
         x = np.ascontiguousarray(np.resize(windows, (batch, *windows.shape[1:])))
-        t = interleaved(sessions, x, repeats if batch == 1 else max(5, repeats // 4))
-        table.add_row(
-            str(batch),
-            f"{t['baseline'] / batch * 1e3:.2f}",
-            f"{t['current'] / batch * 1e3:.2f}",
-            f"{t['baseline'] / t['current']:.2f}x",
-        )
+        t = interleaved(sessions, x, max(5, repeats // batch))
+        cells = []
+        for i in (0, 1):  # wall clock, CPU time
+            base, now = t["baseline"][i], t["current"][i]
+            cells += [f"{base / batch * 1e3:.2f}", f"{now / batch * 1e3:.2f}", f"{base / now:.2f}x"]
+        table.add_row(str(batch), *cells)
     console.print(table)
-
-
-RUNTIMES = Path(__file__).parent.parent / "tests" / "runtimes"
 
 
 def load_onnxruntime(path: Path, batch: int):
@@ -148,58 +165,94 @@ def load_tract(path: Path, batch: int):
     return lambda x: runnable.run([x])
 
 
-def web_result(path: Path, x: np.ndarray, repeats: int) -> tuple[float, float]:
-    """onnxruntime-web (wasm, 1 thread) in Node: session creation s, median run s."""
-    import json
-    import subprocess
+Timing = tuple[float, float, float, float]  # session creation s and CPU s, run s and CPU s (per call)
 
+
+def in_process(load, path: Path, x: np.ndarray, repeats: int) -> Timing:
+    start, cpu = time.perf_counter(), time.process_time()
+    run = load(path, len(x))
+    load_s, load_cpu_s = time.perf_counter() - start, time.process_time() - cpu
+    return load_s, load_cpu_s, *timed_cpu(lambda: run(x), repeats)
+
+
+def web(path: Path, x: np.ndarray, repeats: int) -> Timing:
+    """onnxruntime-web (wasm, 1 thread) in Node (tests/runtimes/run_web.mjs)."""
     with tempfile.TemporaryDirectory() as tmp:
-        np.ascontiguousarray(x).tofile(f"{tmp}/in.bin")
+        x.astype(np.float32).tofile(f"{tmp}/in.bin")
         cmd = ["node", RUNTIMES / "run_web.mjs", path, f"{tmp}/in.bin", str(len(x)), str(x.shape[1]), tmp]
-        subprocess.run([*cmd, str(repeats)], check=True, capture_output=True, timeout=900)
-        result = json.loads(Path(tmp, "result.json").read_text())
-    return result["load_s"], result["run_s"]
+        subprocess.run([*cmd, str(repeats)], check=True, capture_output=True, timeout=1800)
+        r = json.loads(Path(tmp, "result.json").read_text())
+    return r["load_s"], r["load_cpu_s"], r["run_s"], r["run_cpu_s"]
 
 
-def bench_runtimes(variant: str, files: dict[str, Path], windows: np.ndarray, repeats: int) -> None:
-    table = Table(title=f"{variant}: runtimes, 1 thread (session creation s; ms/window at B = 1 and B = 32)")
-    for col in ["runtime", "export", "load s", "B=1", "B=32"]:
+def oldest_onnxruntime(site: Path):
+    """The oldest onnxruntime the `serve` extra allows, pip-installed into site, run in a subprocess."""
+    from runtimes.run_ort import install_oldest_onnxruntime, run_in_onnxruntime
+
+    install_oldest_onnxruntime(site)
+
+    def run(path: Path, x: np.ndarray, repeats: int) -> Timing:
+        with tempfile.TemporaryDirectory() as tmp:
+            done = run_in_onnxruntime(site, path, x, Path(tmp), repeats)
+            if done.returncode != 0:
+                raise RuntimeError(done.stderr.strip().splitlines()[-1])
+            r = json.loads(Path(tmp, "result.json").read_text())
+        return r["load_s"], r["load_cpu_s"], r["run_s"], r["run_cpu_s"]
+
+    return run
+
+
+def bench_runtimes(
+    variant: str, files: dict[str, Path], windows: np.ndarray, repeats: int, tmp: Path
+) -> None:
+    """Session creation and latency in every runtime that loads the file, 1 thread, the same windows.
+
+    Not interleaved (separate processes), so on a loaded machine compare the CPU columns.
+    """
+    from runtimes.run_ort import oldest_onnxruntime as oldest
+
+    table = Table(title=f"{variant}: runtimes, 1 thread (session creation s, ms/window; wall and CPU time)")
+    for col in ["runtime", "export", "load s", "CPU s", "B=1 ms", "CPU ms", "B=32 ms", "CPU ms"]:
         table.add_column(col, justify="right")
-    loaders = {"onnxruntime": load_onnxruntime, "OpenVINO": load_openvino, "tract": load_tract}
-    for runtime, load in loaders.items():
+    runners = {
+        f"onnxruntime {ort.__version__}": lambda p, x, r: in_process(load_onnxruntime, p, x, r),
+        "OpenVINO (f32)": lambda p, x, r: in_process(load_openvino, p, x, r),
+        "tract (batch fixed)": lambda p, x, r: in_process(load_tract, p, x, r),
+    }
+    try:
+        runners[f"onnxruntime {oldest()} (oldest allowed)"] = oldest_onnxruntime(tmp / "ort-site")
+    except (OSError, subprocess.SubprocessError) as err:
+        console.print(f"oldest onnxruntime not installed ({err}): its row is left out")
+    if (RUNTIMES / "node_modules").is_dir():
+        runners["onnxruntime-web (wasm, Node)"] = web
+    for runtime, run in runners.items():
         for name, path in files.items():
             cells = []
-            for batch in (1, 32) if runtime != "tract" else (1,):  # tract: a fixed batch, and slow
+            for batch in (1, 32) if not runtime.startswith("tract") else (1,):  # tract: slow
                 x = np.ascontiguousarray(np.resize(windows, (batch, *windows.shape[1:])))
                 try:
-                    start = time.perf_counter()
-                    run = load(path, batch)
-                    load_s = time.perf_counter() - start
-                    cells.append((load_s, timed(lambda r=run, x=x: r(x), max(3, repeats // 4)) / batch))
+                    load_s, load_cpu_s, run_s, run_cpu_s = run(path, x, max(3, repeats // 4))
                 except Exception as err:  # a runtime that refuses the file is a result too
-                    cells.append((float("nan"), float("nan")))
-                    table.add_row(runtime, name, "-", f"fails: {str(err).splitlines()[0][:70]}", "")
+                    table.add_row(runtime, name, "-", "-", f"fails: {str(err).splitlines()[0][:70]}")
                     break
+                cells.append([load_s, load_cpu_s, run_s / batch * 1e3, run_cpu_s / batch * 1e3])
             else:
-                times = [f"{t * 1e3:.2f}" for _, t in cells] + ["-"] * (2 - len(cells))
-                table.add_row(runtime, name, f"{cells[0][0]:.2f}", *times)
-    if (RUNTIMES / "node_modules").is_dir():
-        for name, path in files.items():
-            row = []
-            for batch in (1, 32):
-                x = np.resize(windows, (batch, *windows.shape[1:])).astype(np.float32)
-                try:
-                    load_s, run_s = web_result(path, x, max(3, repeats // 4))
-                    row.append((load_s, run_s / batch))
-                except Exception as err:
-                    row.append((float("nan"), float("nan")))
-                    print(f"onnxruntime-web, {name}: {err}")
-            table.add_row("onnxruntime-web", name, f"{row[0][0]:.2f}", *[f"{t * 1e3:.2f}" for _, t in row])
+                times = [f"{t:.2f}" for c in cells for t in c[2:]] + ["-"] * (4 - 2 * len(cells))
+                table.add_row(runtime, name, f"{cells[0][0]:.2f}", f"{cells[0][1]:.2f}", *times)
     console.print(table)
 
 
+PARTS = ("latency", "baseline", "runtimes", "precision")
+
+
 def bench_variant(
-    variant: str, windows: np.ndarray, repeats: int, tmp: Path, peaks: dict, baseline: Path | None = None
+    variant: str,
+    windows: np.ndarray,
+    repeats: int,
+    tmp: Path,
+    peaks: dict,
+    baseline: Path | None = None,
+    parts: tuple[str, ...] = PARTS,
 ) -> None:
     cfg = get_config(variant)
     torch.manual_seed(0)
@@ -207,9 +260,24 @@ def bench_variant(
     stats = LabelStats(mean=[0.0] * 6, std=[1.0] * 6)
     ckpt = Checkpoint(config=cfg, state_dict=model.state_dict(), label_stats=stats)
     fp32 = export_onnx(ckpt, tmp / f"{variant}.onnx", git_commit="bench")
+
+    if "latency" in parts:
+        bench_latency(variant, fp32, model, windows, repeats, peaks)
+    if baseline is not None and "baseline" in parts:
+        bench_baseline(variant, fp32, baseline, windows, repeats * 5)
+    if "runtimes" in parts:
+        files = {"current": fp32, **({"baseline": baseline} if baseline else {})}
+        bench_runtimes(variant, files, windows, repeats, tmp)
+    if "precision" in parts:
+        bench_precision(variant, fp32, windows, repeats, tmp)
+
+
+def bench_latency(
+    variant: str, fp32: Path, model: torch.nn.Module, windows: np.ndarray, repeats: int, peaks: dict
+) -> None:
+    cfg = get_config(variant)
     front = sampling_model(cfg).SerializeToString()
     flops = 2 * count_macs(model)
-
     table = Table(title=f"{variant}: latency per window (ms), {len(windows)} real IJRR windows")
     for col in ["B", "threads", "onnxruntime", "PyTorch eager", "ratio", "FPS/KNN share", "GFLOP/s", "peak"]:
         table.add_column(col, justify="right")
@@ -234,13 +302,10 @@ def bench_variant(
                 f"{peaks[threads]:.0f}",
             )
     console.print(table)
-    if baseline is not None:
-        bench_baseline(variant, fp32, baseline, windows, repeats * 5)
-    bench_runtimes(
-        variant, {"current": fp32, **({"baseline": baseline} if baseline else {})}, windows, repeats
-    )
 
-    # Reduced precision: latency at B = 1 and B = 32 on one thread, and the change against FP32.
+
+def bench_precision(variant: str, fp32: Path, windows: np.ndarray, repeats: int, tmp: Path) -> None:
+    """Reduced precision: latency at B = 1 and B = 32 on one thread, and the change against FP32."""
     int8 = tmp / f"{variant}.int8.onnx"
     quantize_dynamic(str(fp32), str(int8), weight_type=QuantType.QInt8)
     half = fp16_model(fp32).SerializeToString()
@@ -284,6 +349,7 @@ def main() -> None:
     parser.add_argument(
         "--baseline", nargs="*", default=[], metavar="VARIANT=FILE", help="an earlier export to compare"
     )
+    parser.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS), help="the tables to print")
     args = parser.parse_args()
     baselines = {v: Path(f) for v, _, f in (b.partition("=") for b in args.baseline)}
     windows = ijrr_windows(get_config("pepnet").num_points)
@@ -293,7 +359,9 @@ def main() -> None:
     )
     with tempfile.TemporaryDirectory() as tmp:
         for variant in args.variants:
-            bench_variant(variant, windows, args.repeats, Path(tmp), peaks, baselines.get(variant))
+            bench_variant(
+                variant, windows, args.repeats, Path(tmp), peaks, baselines.get(variant), tuple(args.parts)
+            )
 
 
 if __name__ == "__main__":

@@ -11,12 +11,9 @@ bound by pip into a temporary folder.
 from __future__ import annotations
 
 import json
-import re
 import shutil
 import socket
 import subprocess
-import sys
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +21,7 @@ import onnxruntime as ort
 import openvino
 import pytest
 import tract
+from runtimes.run_ort import install_oldest_onnxruntime, oldest_onnxruntime, run_in_onnxruntime
 from test_export import SENSOR, make_ckpt, real_events, session
 
 from pepnet.events import normalise
@@ -111,35 +109,15 @@ def _registry_reachable(host: str) -> bool:
         return False
 
 
-def oldest_onnxruntime() -> str:
-    """The lower bound of onnxruntime in the `serve` extra of pyproject.toml."""
-    serve = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["serve"]
-    (bound,) = [m.group(1) for r in serve if (m := re.fullmatch(r"onnxruntime>=([\d.]+)", r))]
-    return bound
-
-
 @pytest.mark.network
 def test_the_oldest_onnxruntime_runs_the_file(model, real, expected, tmp_path):
     if not _registry_reachable("pypi.org"):
         pytest.skip("pypi.org unreachable: cannot install the oldest onnxruntime")
-    target = tmp_path / "site"
-    pin = f"onnxruntime=={oldest_onnxruntime()}.*"
-    install = [sys.executable, "-m", "pip", "install", "-q", "--disable-pip-version-check", "--no-deps"]
-    subprocess.run([*install, "--target", target, pin], check=True, capture_output=True, timeout=300)
-    np.save(tmp_path / "in.npy", real)
-    script = (
-        "import sys, numpy as np, onnxruntime as ort;"
-        "so = ort.SessionOptions(); so.intra_op_num_threads = 1;"
-        f"s = ort.InferenceSession({str(model)!r}, so, providers=['CPUExecutionProvider']);"
-        f"out = s.run(None, {{'events': np.load({str(tmp_path / 'in.npy')!r})}});"
-        f"np.savez({str(tmp_path / 'out.npz')!r}, *out); print(ort.__version__)"
-    )
-    env = {"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"}
-    done = subprocess.run(
-        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300
-    )
+    install_oldest_onnxruntime(tmp_path / "site")
+    done = run_in_onnxruntime(tmp_path / "site", model, real, tmp_path)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().startswith(oldest_onnxruntime()), done.stdout  # not the venv's own
+    version = json.loads((tmp_path / "result.json").read_text())["version"]
+    assert version.startswith(oldest_onnxruntime()), version  # not the venv's own
     with np.load(tmp_path / "out.npz") as out:
         assert_agrees([out[f"arr_{i}"] for i in range(len(out.files))], expected)
 
