@@ -19,9 +19,6 @@ import asyncio
 import json
 import os
 import re
-import signal
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -34,6 +31,7 @@ import onnxruntime as ort
 from pepnet import BUNDLED_MODEL
 from pepnet.events import cut_windows, relative_points
 from pepnet.export.metadata import read_metadata
+from pepnet.launcher import ServeProcess
 from pepnet.model.data.ijrr import read_events
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 from pepnet.server.proto_gen import pose_service_pb2_grpc as pb_grpc
@@ -136,32 +134,10 @@ async def load(
     return latencies, time.perf_counter() - (stop_at - seconds)
 
 
-def start_server(model: Path, threads: int, max_batch: int) -> tuple[subprocess.Popen, str, str]:
-    cmd = [
-        sys.executable,
-        "-m",
-        "pepnet",
-        "serve",
-        "--model",
-        str(model),
-        "--http-port",
-        "0",
-        "--grpc-port",
-        "0",
-    ]
+def start_server(model: Path, threads: int, max_batch: int) -> ServeProcess:
     settings = {"INTRA_OP_THREADS": threads, "MAX_BATCH": max_batch, "ACCESS_LOG": "false",
                 "QUEUE_SIZE": 4096, "REQUEST_TIMEOUT_S": 300}  # fmt: skip
-    env = {**os.environ, **{f"PEPNET_{k}": str(v) for k, v in settings.items()}}
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
-    assert proc.stderr is not None
-    ports = None
-    for line in proc.stderr:
-        entry = json.loads(line) if line.startswith("{") else {}
-        if entry.get("msg") == "listening":
-            ports = entry
-        if entry.get("msg") == "ready" and ports:
-            return proc, f"http://127.0.0.1:{ports['http_port']}", f"127.0.0.1:{ports['grpc_port']}"
-    raise SystemExit(f"the server did not start: {proc.wait()}")
+    return ServeProcess("--model", str(model), env={f"PEPNET_{k}": str(v) for k, v in settings.items()})
 
 
 def fresh_model(folder: Path) -> Path:
@@ -198,6 +174,13 @@ def table(baseline: float, rows: list[tuple[str, int, float, float, float]], hea
     return "\n".join(lines)
 
 
+def write_docs_block(name: str, text: str) -> None:
+    """`text` in docs/SERVER.md, between the markers <!-- name:start --> and <!-- name:end -->."""
+    block = f"<!-- {name}:start -->\n{text}\n<!-- {name}:end -->"
+    pattern = f"<!-- {name}:start -->.*<!-- {name}:end -->"
+    DOCS.write_text(re.sub(pattern, lambda _: block, DOCS.read_text(), flags=re.DOTALL))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
@@ -217,7 +200,8 @@ def main() -> None:
         windows = real_windows(md.num_points)
         load_average = os.getloadavg()[0]
         before = in_process(model, windows, md.num_points, args.max_batch, args.threads, args.seconds)
-        proc, http, target = start_server(model, args.threads, args.max_batch)
+        server = start_server(model, args.threads, args.max_batch)
+        http, target = server.urls()
         rows = []
         try:
             for mode in MODES:
@@ -232,8 +216,7 @@ def main() -> None:
                     rows.append((mode, c, rate, p50, p99))
                     print(f"{mode:15s} c={c:3d} {rate:8.1f} w/s p50 {p50:7.1f} ms p99 {p99:7.1f} ms")
         finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(60)
+            server.stop(60)
         # measured before and after the server runs; the better one, so that the ratios are not flattered
         after = in_process(model, windows, md.num_points, args.max_batch, args.threads, args.seconds)
         baseline = max(before, after)
@@ -247,11 +230,7 @@ def main() -> None:
     print()
     print(text)
     if args.write_docs:
-        doc = DOCS.read_text()
-        block = f"<!-- bench:start -->\n{text}\n<!-- bench:end -->"
-        DOCS.write_text(
-            re.sub(r"<!-- bench:start -->.*<!-- bench:end -->", lambda _: block, doc, flags=re.DOTALL)
-        )
+        write_docs_block("bench", text)
 
 
 if __name__ == "__main__":

@@ -14,60 +14,16 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pepnet.launcher import ServeProcess
+
 ASSETS = Path(__file__).resolve().parent / "assets"
 MODEL = ASSETS / "pepnet-tiny.onnx"
-
-
-class Server:
-    """`pepnet serve` on free ports; the ports come from its "listening" log line."""
-
-    def __init__(self, model: Path, threads: int):
-        env = {**os.environ, "PEPNET_INTRA_OP_THREADS": str(threads), "PEPNET_ACCESS_LOG": "false"}
-        cmd = [sys.executable, "-m", "pepnet", "serve", "--model", str(model)]
-        cmd += ["--http-port", "0", "--grpc-port", "0"]
-        self.proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
-        self.lines: list[dict[str, Any]] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            try:
-                self.lines.append(json.loads(line))
-            except json.JSONDecodeError:
-                self.lines.append({"msg": line.rstrip()})
-
-    def wait(self, msg: str, timeout: float = 120) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for line in list(self.lines):
-                if line.get("msg") == msg:
-                    return line
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.05)
-        tail = "\n".join(str(x.get("msg")) for x in self.lines[-20:])
-        raise RuntimeError(f"server: no {msg!r} from `pepnet serve`:\n{tail}")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()  # SIGTERM: it drains and exits
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
 
 
 def simulate_start(scene: str, motion: str, windows: int, n: int) -> Any:
@@ -129,7 +85,9 @@ def run(
 
     n = read_metadata(model).num_points
     print(f"starting `pepnet serve --model {model.name}` ...", flush=True)
-    server = Server(model, threads)
+    server = ServeProcess(
+        "--model", str(model), "--threads", str(threads), env={"PEPNET_ACCESS_LOG": "false"}
+    )
     try:
         print(
             f"simulating the start of the benchmark sequence {scene}_{motion} ({windows} windows) ...",
@@ -142,10 +100,8 @@ def run(
             f"  {len(ev):,} events over {ev.t[-1] / 1e6:.2f} s in {time.monotonic() - started:.1f} s",
             flush=True,
         )
-        ports = server.wait("listening")
-        server.wait("ready")
-        target = f"127.0.0.1:{ports['grpc_port']}"
-        print(f"server ready: gRPC {target}, REST http://127.0.0.1:{ports['http_port']}", flush=True)
+        url, target = server.urls()
+        print(f"server ready: gRPC {target}, REST {url}", flush=True)
 
         def chunks():  # the camera: 10 ms of events at a time
             step = 10_000

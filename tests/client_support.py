@@ -8,7 +8,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from server_support import ServeProcess, direct, real_windows, tiny_model
+from server_support import direct, real_windows, serve_process, tiny_model
+
+from pepnet.launcher import ServeProcess
 
 CLIENTS = Path(__file__).resolve().parent.parent / "clients"
 sys.path.insert(0, str(CLIENTS / "python" / "src"))  # the SDK is its own distribution, not part of pepnet
@@ -33,7 +35,7 @@ class Server:
         return f"127.0.0.1:{self.grpc_port}"
 
     def start(self, wait: bool = True) -> Server:
-        self.process = ServeProcess(
+        self.process = serve_process(
             "--model", str(tiny_model()), "--http-port", str(self.http_port),
             "--grpc-port", str(self.grpc_port), env=self.env,
         )  # fmt: skip

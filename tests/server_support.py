@@ -6,15 +6,9 @@ from __future__ import annotations
 import asyncio
 import atexit
 import functools
-import json
-import os
 import shutil
-import subprocess
-import sys
 import tempfile
 import threading
-import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +17,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from support import load_ijrr_slice
 
 from pepnet.events import cut_windows, relative_points
+from pepnet.launcher import ServeProcess
 
 N = 1024
 SLICES = ["shapes_rotation", "poster_translation", "boxes_rotation", "dynamic_translation"]
@@ -148,44 +143,6 @@ def metric(text: str, name: str, **labels: str) -> float:
     return 0.0
 
 
-class ServeProcess:
-    """`pepnet serve` as a subprocess on free ports; its JSON log lines are collected."""
-
-    def __init__(self, *args: str, env: dict[str, str] | None = None):
-        cmd = [sys.executable, "-m", "pepnet", "serve", "--http-port", "0", "--grpc-port", "0", *args]
-        self.proc = subprocess.Popen(
-            cmd,
-            stderr=subprocess.PIPE,
-            text=True,
-            env={**os.environ, "PEPNET_INTRA_OP_THREADS": "1", **(env or {})},
-        )
-        self.lines: list[dict[str, Any]] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            try:
-                self.lines.append(json.loads(line))
-            except json.JSONDecodeError:
-                self.lines.append({"msg": line.rstrip()})
-
-    def wait_for(self, msg: str, timeout: float = 60) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for line in self.lines:
-                if line.get("msg") == msg:
-                    return line
-            if self.proc.poll() is not None and not self._reader.is_alive():
-                break
-            time.sleep(0.05)
-        raise AssertionError(f"no log line {msg!r}; got {self.lines}")
-
-    def logs(self, msg: str) -> Iterator[dict[str, Any]]:
-        return (line for line in list(self.lines) if line.get("msg") == msg)
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(10)
+def serve_process(*args: str, env: dict[str, str] | None = None) -> ServeProcess:
+    """`pepnet serve *args` (free ports unless args name some) with one onnxruntime thread."""
+    return ServeProcess(*args, env={"PEPNET_INTRA_OP_THREADS": "1", **(env or {})})

@@ -16,10 +16,10 @@ import httpx
 import numpy as np
 import pytest
 from server_support import (
-    ServeProcess,
     ServerThread,
     metric,
     real_windows,
+    serve_process,
     tiny_model,
     window_json,
     window_message,
@@ -275,7 +275,7 @@ def _big_window(events: int = 65536) -> dict[str, np.ndarray]:
 @pytest.mark.slow
 def test_streams_that_never_read_cannot_push_memory_past_the_budget():
     budget = 16 * 1024 * 1024
-    server = ServeProcess(
+    server = serve_process(
         "--model",
         str(tiny_model()),
         env={

@@ -17,7 +17,7 @@ import numpy as np
 import onnx
 import pytest
 from onnx import TensorProto, helper
-from server_support import ServeProcess, real_windows, tiny_model, window_message
+from server_support import real_windows, serve_process, tiny_model, window_message
 
 from pepnet.export.metadata import ModelMetadata, read_metadata
 from pepnet.server.proto_gen import pose_service_pb2 as pb
@@ -25,7 +25,7 @@ from pepnet.server.proto_gen import pose_service_pb2_grpc as pb_grpc
 
 
 def test_sigterm_during_a_stream_answers_every_window_read():
-    server = ServeProcess(
+    server = serve_process(
         "--model", str(tiny_model()), env={"PEPNET_MAX_BATCH": "8", "PEPNET_GRACE_PERIOD_S": "30"}
     )
     try:
@@ -181,7 +181,7 @@ def test_a_port_in_use_is_one_clear_line_and_exit_3(door):
 
 
 def test_logs_stay_json_lines_when_clients_cancel_and_time_out():
-    server = ServeProcess("--model", str(tiny_model()), env={"PEPNET_MAX_QUEUE_DELAY_US": "50000"})
+    server = serve_process("--model", str(tiny_model()), env={"PEPNET_MAX_QUEUE_DELAY_US": "50000"})
     try:
         grpc_port = server.wait_for("ready") and server.wait_for("listening")["grpc_port"]
         window = window_message(real_windows()[0])
