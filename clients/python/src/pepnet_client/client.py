@@ -5,7 +5,8 @@ from __future__ import annotations
 import random
 import time
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any, Literal
+from types import ModuleType
+from typing import Any, Generic, Literal, TypeVar
 
 import grpc
 import httpx
@@ -25,23 +26,16 @@ BUSY = {
     "queue_full", "over_budget", "too_many_connections", "too_many_streams", "not_ready",
     "resource_exhausted", "unavailable",
 }  # fmt: skip
+Http = TypeVar("Http", httpx.Client, httpx.AsyncClient)
 
 
-class PoseClient:
-    """A client of one pepnet server: REST at `url` (e.g. "http://127.0.0.1:8000"), gRPC at
-    `grpc_target` (e.g. "127.0.0.1:50051"), or both.
+class Base(Generic[Http]):
+    """What PoseClient and AsyncPoseClient share: the arguments (see PoseClient), the connections
+    (made by the subclass's `_http_type` and `_channels`: grpc or grpc.aio), the requests and how
+    their answers and refusals read, and when to try again."""
 
-    `token`: the server's bearer token, if it requires one. `timeout_s`: the
-    deadline of each call, retries included (gRPC deadline, or the REST timeout
-    and the server's `X-Timeout-Ms`); in a stream, the time each window has to
-    be answered. `grpc_credentials`: for a TLS server
-    (`grpc.ssl_channel_credentials(root_certificates=...)`). `verify`: REST TLS,
-    a CA bundle path (or an `ssl.SSLContext`, or False). `retries`: how often a
-    call refused with 429 / RESOURCE_EXHAUSTED or 503 / UNAVAILABLE is tried
-    again, after the server's Retry-After or a jittered exponential backoff.
-    `wait_for_ready`: gRPC calls wait for the channel to connect (within their
-    deadline) instead of failing at once.
-    """
+    _http_type: Callable[..., Http]
+    _channels: ModuleType
 
     def __init__(
         self,
@@ -63,20 +57,133 @@ class PoseClient:
         self._grpc_target, self._grpc_credentials = grpc_target, grpc_credentials
         self._rng = random.Random()
         self._auth = (("authorization", f"Bearer {token}"),) if token else ()
-        self._http = (
-            httpx.Client(base_url=url, headers=dict(self._auth), timeout=timeout_s, verify=verify)
+        self._http: Http | None = (
+            self._http_type(base_url=url, headers=dict(self._auth), timeout=timeout_s, verify=verify)
             if url
             else None
         )
-        self._channel = None
-        self._stub = None
+        self._channel: Any = None
+        self._stub: Any = None
         if grpc_target is not None:
             self._channel = (
-                grpc.secure_channel(grpc_target, grpc_credentials)
+                self._channels.secure_channel(grpc_target, grpc_credentials)
                 if grpc_credentials
-                else grpc.insecure_channel(grpc_target)
+                else self._channels.insecure_channel(grpc_target)
             )
             self._stub = pb_grpc.PoseServiceStub(self._channel)
+
+    def _route(
+        self, windows: Window | Sequence[Window], via: Transport | None
+    ) -> tuple[list[Window], Transport]:
+        """The windows as a list, and the transport: by default gRPC when a target was given, else
+        REST protobuf."""
+        batch = [windows] if isinstance(windows, Window) else list(windows)
+        via = via or ("grpc" if self._stub is not None else "protobuf")
+        if via not in ("grpc", "protobuf", "json"):
+            raise ValueError(f"via: must be 'grpc', 'protobuf' or 'json', got {via!r}")
+        if via == "grpc" and self._stub is None:
+            raise ValueError("grpc_target: this client was made without a gRPC target")
+        return batch, via
+
+    def _grpc_call(self, method: str, request: Any) -> Callable[[float], Any]:
+        """`call(seconds left)`: one try of a unary gRPC method."""
+        rpc = getattr(self._stub, method)
+        return lambda left: rpc(
+            request, timeout=left, metadata=self._auth, wait_for_ready=self.wait_for_ready
+        )
+
+    @staticmethod
+    def _rest_request(batch: list[Window], via: Transport) -> dict[str, Any]:
+        """The arguments of the POST /v1/poses of a batch: a protobuf or a JSON body."""
+        if via == "protobuf":
+            body = pb.PredictRequest(windows=[w.encode() for w in batch]).SerializeToString()
+            return {"content": body, "headers": {"Content-Type": PROTOBUF, "Accept": PROTOBUF}}
+        return {"json": {"windows": [w.to_json() for w in batch]}}
+
+    @staticmethod
+    def _rest_poses(r: httpx.Response, via: Transport) -> list[Pose]:
+        if via == "protobuf":
+            return [Pose.from_message(p) for p in pb.PredictResponse.FromString(r.content).poses]
+        return [Pose.from_json(p) for p in r.json()["poses"]]
+
+    @staticmethod
+    def _model_info(r: httpx.Response) -> pb.ModelInfo:
+        return json_format.ParseDict(r.json(), pb.ModelInfo(), ignore_unknown_fields=True)
+
+    def _stream_options(
+        self, fallback_targets: Sequence[str], window_timeout_s: float | Literal["client"] | None
+    ) -> dict[str, Any]:
+        if self._grpc_target is None:
+            raise ValueError("grpc_target: this client was made without a gRPC target")
+        return {
+            "targets": [self._grpc_target, *fallback_targets],
+            "metadata": self._auth,
+            "credentials": self._grpc_credentials,
+            "window_timeout_s": self.timeout_s if window_timeout_s == "client" else window_timeout_s,
+        }
+
+    def _pause(self, err: PoseError, attempt: int) -> float | None:
+        """Seconds to wait before trying again, or None: do not retry this error."""
+        busy = err.reason in BUSY or err.http_status in (429, 503)
+        if not busy or attempt >= self.retries:
+            return None
+        backoff = min(2.0, 0.05 * 2**attempt) * self._rng.uniform(0.8, 1.2)
+        return max(backoff, (err.retry_after_s or 0.0) * self._rng.uniform(1.0, 1.2))
+
+    def _http_client(self) -> Http:
+        if self._http is None:
+            raise ValueError("url: this client was made without a REST URL")
+        return self._http
+
+    @staticmethod
+    def _headers(method: str, extra: dict[str, str], left: float) -> dict[str, str]:
+        """A REST try's headers: a POST tells the server its deadline (X-Timeout-Ms)."""
+        headers = dict(extra)
+        if method == "POST":
+            headers["X-Timeout-Ms"] = str(max(1, round(left * 1000)))
+        return headers
+
+    @staticmethod
+    def _unreachable(err: httpx.TransportError) -> PoseError:
+        return PoseError(f"server: {type(err).__name__}: {err}", reason="unavailable")
+
+    @staticmethod
+    def _checked(r: httpx.Response) -> httpx.Response:
+        if r.is_success:
+            return r
+        try:
+            body = r.json()
+        except ValueError:
+            body = {}
+        if not isinstance(body, dict):
+            body = {}
+        raise PoseError(
+            body.get("error") or f"HTTP {r.status_code}: {r.text[:200]}",
+            field=body.get("field"),
+            reason=body.get("reason"),
+            http_status=r.status_code,
+            retry_after_s=retry_after(r.headers.get("retry-after")),
+        )
+
+
+class PoseClient(Base[httpx.Client]):
+    """A client of one pepnet server: REST at `url` (e.g. "http://127.0.0.1:8000"), gRPC at
+    `grpc_target` (e.g. "127.0.0.1:50051"), or both.
+
+    `token`: the server's bearer token, if it requires one. `timeout_s`: the
+    deadline of each call, retries included (gRPC deadline, or the REST timeout
+    and the server's `X-Timeout-Ms`); in a stream, the time each window has to
+    be answered. `grpc_credentials`: for a TLS server
+    (`grpc.ssl_channel_credentials(root_certificates=...)`). `verify`: REST TLS,
+    a CA bundle path (or an `ssl.SSLContext`, or False). `retries`: how often a
+    call refused with 429 / RESOURCE_EXHAUSTED or 503 / UNAVAILABLE is tried
+    again, after the server's Retry-After or a jittered exponential backoff.
+    `wait_for_ready`: gRPC calls wait for the channel to connect (within their
+    deadline) instead of failing at once.
+    """
+
+    _http_type = httpx.Client
+    _channels = grpc
 
     def __enter__(self) -> PoseClient:
         return self
@@ -95,42 +202,20 @@ class PoseClient:
     def predict(self, windows: Window | Sequence[Window], *, via: Transport | None = None) -> list[Pose]:
         """One pose per window, in order. `via`: "grpc", "protobuf" (REST binary) or "json" (REST JSON);
         by default gRPC when a target was given, else REST protobuf."""
-        batch = [windows] if isinstance(windows, Window) else list(windows)
+        batch, via = self._route(windows, via)
         if not batch:
             return []  # a push that completed no window
-        via = via or ("grpc" if self._stub is not None else "protobuf")
         if via == "grpc":
             request = pb.PredictRequest(windows=[w.encode() for w in batch])
-            stub = self._grpc()
-            reply = self._retrying(
-                lambda left: stub.Predict(
-                    request, timeout=left, metadata=self._auth, wait_for_ready=self.wait_for_ready
-                )
-            )
+            reply = self._retrying(self._grpc_call("Predict", request))
             return [Pose.from_message(p) for p in reply.poses]
-        if via == "protobuf":
-            body = pb.PredictRequest(windows=[w.encode() for w in batch]).SerializeToString()
-            r = self._post("/v1/poses", content=body, headers={"Content-Type": PROTOBUF, "Accept": PROTOBUF})
-            return [Pose.from_message(p) for p in pb.PredictResponse.FromString(r.content).poses]
-        if via == "json":
-            r = self._post("/v1/poses", json={"windows": [w.to_json() for w in batch]})
-            return [Pose.from_json(p) for p in r.json()["poses"]]
-        raise ValueError(f"via: must be 'grpc', 'protobuf' or 'json', got {via!r}")
+        return self._rest_poses(self._request("POST", "/v1/poses", **self._rest_request(batch, via)), via)
 
     def model_info(self) -> pb.ModelInfo:
         """The served model and the server's limits (N, sensor size, min/max events, ...)."""
         if self._stub is not None:
-            stub = self._stub
-            return self._retrying(
-                lambda left: stub.GetModelInfo(
-                    pb.GetModelInfoRequest(),
-                    timeout=left,
-                    metadata=self._auth,
-                    wait_for_ready=self.wait_for_ready,
-                )
-            )
-        r = self._request("GET", "/v1/model")
-        return json_format.ParseDict(r.json(), pb.ModelInfo(), ignore_unknown_fields=True)
+            return self._retrying(self._grpc_call("GetModelInfo", pb.GetModelInfoRequest()))
+        return self._model_info(self._request("GET", "/v1/model"))
 
     # --- a stream of windows ------------------------------------------------------------------
 
@@ -155,16 +240,7 @@ class PoseClient:
         max_failures). Use it in a `with` block, or just break out of the loop:
         either cancels the call at once.
         """
-        if self._grpc_target is None:
-            raise ValueError("grpc_target: this client was made without a gRPC target")
-        return StreamSession(
-            windows,
-            [self._grpc_target, *fallback_targets],
-            metadata=self._auth,
-            credentials=self._grpc_credentials,
-            window_timeout_s=self.timeout_s if window_timeout_s == "client" else window_timeout_s,
-            **options,
-        )
+        return StreamSession(windows, **self._stream_options(fallback_targets, window_timeout_s), **options)
 
     def wait_until_ready(self, timeout_s: float = 60.0, *, poll_s: float = 0.1) -> None:
         """Block until the server says it is ready (gRPC health SERVING, else REST
@@ -199,11 +275,6 @@ class PoseClient:
 
     # --- plumbing -----------------------------------------------------------------------------
 
-    def _grpc(self) -> pb_grpc.PoseServiceStub:
-        if self._stub is None:
-            raise ValueError("grpc_target: this client was made without a gRPC target")
-        return self._stub
-
     def _retrying(self, call: Callable[[float], Any]) -> Any:
         """`call(seconds left)`, again after a busy or not-ready answer while retries and time remain."""
         deadline = time.monotonic() + self.timeout_s
@@ -222,48 +293,16 @@ class PoseClient:
             time.sleep(pause)
             attempt += 1
 
-    def _pause(self, err: PoseError, attempt: int) -> float | None:
-        """Seconds to wait before trying again, or None: do not retry this error."""
-        busy = err.reason in BUSY or err.http_status in (429, 503)
-        if not busy or attempt >= self.retries:
-            return None
-        backoff = min(2.0, 0.05 * 2**attempt) * self._rng.uniform(0.8, 1.2)
-        return max(backoff, (err.retry_after_s or 0.0) * self._rng.uniform(1.0, 1.2))
-
-    def _post(self, path: str, **kwargs: Any) -> httpx.Response:
-        return self._request("POST", path, **kwargs)
-
     def _request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
-        if self._http is None:
-            raise ValueError("url: this client was made without a REST URL")
-        http = self._http
-        extra = kwargs.pop("headers", {})
+        http, extra = self._http_client(), kwargs.pop("headers", {})
 
         def attempt(left: float) -> httpx.Response:
-            headers = dict(extra)
-            if method == "POST":
-                headers["X-Timeout-Ms"] = str(max(1, round(left * 1000)))
             try:
-                r = http.request(method, path, headers=headers, timeout=left, **kwargs)
+                r = http.request(
+                    method, path, headers=self._headers(method, extra, left), timeout=left, **kwargs
+                )
             except httpx.TransportError as err:
-                raise PoseError(f"server: {type(err).__name__}: {err}", reason="unavailable") from None
+                raise self._unreachable(err) from None
             return self._checked(r)
 
         return self._retrying(attempt)
-
-    def _checked(self, r: httpx.Response) -> httpx.Response:
-        if r.is_success:
-            return r
-        try:
-            body = r.json()
-        except ValueError:
-            body = {}
-        if not isinstance(body, dict):
-            body = {}
-        raise PoseError(
-            body.get("error") or f"HTTP {r.status_code}: {r.text[:200]}",
-            field=body.get("field"),
-            reason=body.get("reason"),
-            http_status=r.status_code,
-            retry_after_s=retry_after(r.headers.get("retry-after")),
-        )

@@ -32,7 +32,7 @@ import time
 from collections import deque
 from collections.abc import Generator, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, TypedDict, Unpack
 
 import grpc
 
@@ -108,6 +108,22 @@ class _Entry:
     sends: int = 0
 
 
+class StreamOptions(TypedDict, total=False):
+    """StreamSession's keyword arguments (their defaults are _Core's)."""
+
+    metadata: Sequence[tuple[str, str]]
+    credentials: grpc.ChannelCredentials | None
+    max_in_flight: int
+    policy: Policy
+    max_unsent: int
+    window_timeout_s: float | None
+    timeout_s: float | None
+    backoff: Backoff
+    max_failures: int | None
+    seed: int | None
+    channel_options: Sequence[tuple[str, Any]]
+
+
 class StreamSession:
     """Iterate it for one answer per window (a `Pose` or a `PoseError`), in the caller's order.
 
@@ -123,28 +139,8 @@ class StreamSession:
     `with` block) cancels the call at once.
     """
 
-    def __init__(
-        self,
-        windows: Iterable[Window],
-        targets: Sequence[str],
-        *,
-        metadata: Sequence[tuple[str, str]] = (),
-        credentials: grpc.ChannelCredentials | None = None,
-        max_in_flight: int = 32,
-        policy: Policy = "all",
-        max_unsent: int = 1,
-        window_timeout_s: float | None = 10.0,
-        timeout_s: float | None = None,
-        backoff: Backoff = Backoff(),
-        max_failures: int | None = None,
-        seed: int | None = None,
-        channel_options: Sequence[tuple[str, Any]] = (),
-    ):
-        self._core = _Core(
-            windows, targets, metadata=metadata, credentials=credentials, max_in_flight=max_in_flight,
-            policy=policy, max_unsent=max_unsent, window_timeout_s=window_timeout_s, timeout_s=timeout_s,
-            backoff=backoff, max_failures=max_failures, seed=seed, channel_options=channel_options,
-        )  # fmt: skip
+    def __init__(self, windows: Iterable[Window], targets: Sequence[str], **options: Unpack[StreamOptions]):
+        self._core = _Core(windows, targets, **options)
         self._answers = self._core.run()
 
     @property
@@ -271,46 +267,49 @@ class _Core:
                     if error is None and self._finished():
                         continue
                     failed = None if error is None else PoseError.from_rpc(error)
-                    code = None if failed is None else failed.grpc_code
                     if failed is not None and not retryable(failed):
                         raise failed
-                    failures = 0 if progress else failures + 1
-                    if self.max_failures is not None and failures >= self.max_failures:
-                        self._drop_call()
-                        yield from self._give_up(everything=True)
-                        raise PoseError(
-                            f"stream: {failures} connections failed in a row, the last with "
-                            f"{code.name if code else 'an early end'}; every unanswered window was given up",
-                            reason="unavailable",
-                            grpc_code=code,
-                        )
-                    hint = 0.0 if failed is None else failed.retry_after_s or 0.0
-                    retry_at = time.monotonic() + max(hint, self.backoff.delay(max(failures, 1), self._rng))
                     self._next_target()
-                    continue
-                out = self._take(answer)
-                if out is None:
-                    continue
-                if isinstance(out, PoseError) and retryable(out):
+                else:
+                    out = self._take(answer)
+                    if out is None:
+                        continue
+                    if not (isinstance(out, PoseError) and retryable(out)):
+                        progress = True
+                        failures = 0
+                        yield self._answered(out)
+                        continue
                     # e.g. queue_full: this window and the ones behind it go again, after a pause
                     self._drop_call()
-                    failures = 0 if progress else failures + 1
-                    hint = out.retry_after_s or 0.0
-                    retry_at = time.monotonic() + max(hint, self.backoff.delay(max(failures, 1), self._rng))
-                    continue
-                progress = True
-                failures = 0
-                with self._cv:
-                    self.buffer.popleft()
-                    self._head += 1
-                    self._cv.notify_all()
-                if isinstance(out, Pose):
-                    self.stats.poses += 1
-                else:
-                    self.stats.refused += 1
-                yield out
+                    failed = out
+                # one schedule for both: the call ended early, or the server was busy for now
+                failures = 0 if progress else failures + 1
+                if self.max_failures is not None and failures >= self.max_failures:
+                    self._drop_call()
+                    yield from self._give_up(everything=True)
+                    code = None if failed is None else failed.grpc_code
+                    raise PoseError(
+                        f"stream: {failures} connections failed in a row, the last with "
+                        f"{code.name if code else 'an early end'}; every unanswered window was given up",
+                        reason="unavailable",
+                        grpc_code=code,
+                    )
+                hint = 0.0 if failed is None else failed.retry_after_s or 0.0
+                retry_at = time.monotonic() + max(hint, self.backoff.delay(max(failures, 1), self._rng))
         finally:
             self.shutdown()
+
+    def _answered(self, out: Answer) -> Answer:
+        """The oldest window's answer, final: off the buffer, counted."""
+        with self._cv:
+            self.buffer.popleft()
+            self._head += 1
+            self._cv.notify_all()
+        if isinstance(out, Pose):
+            self.stats.poses += 1
+        else:
+            self.stats.refused += 1
+        return out
 
     def shutdown(self) -> None:
         with self._cv:
