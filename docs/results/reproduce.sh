@@ -20,11 +20,30 @@ done
 # full PEPNet on shapes_6dof (what the CPU budget allowed): 6 epochs, then resumed onto a 14-epoch cosine
 $PEPNET benchmark protocol data/bench11 --model pepnet --only shapes_6dof --epochs 6 --threads "$THREADS" --out runs/protocol
 $PEPNET benchmark protocol data/bench11 --model pepnet --only shapes_6dof --epochs 14 --threads "$THREADS" --out runs/protocol
+# full PEPNet on poster_6dof, 20 epochs
+$PEPNET benchmark protocol data/bench11 --model pepnet --only poster_6dof --epochs 20 --threads "$THREADS" --out runs/protocol
+# the novel split (the last 30% in time) on three sequences
+for s in shapes_6dof poster_6dof poster_rotation; do
+    $PEPNET benchmark protocol data/bench11 --split novel --model baseline --model baseline-tiny --model pepnet-tiny \
+        --only "$s" --epochs 20 --threads "$THREADS" --out runs/protocol
+done
+# ablations on PEPNet-tiny (and the CNNs where they apply), each in its own run folder
+A="$PEPNET benchmark protocol data/bench11 --threads $THREADS"
+for s in shapes_6dof poster_6dof; do
+    $A --model pepnet-tiny --only "$s" --epochs 20 --arch pool=max --out runs/ablation-maxpool
+    $A --model pepnet-tiny --only "$s" --epochs 20 --arch temporal=none --out runs/ablation-no-lstm
+done
+$A --model baseline --model baseline-tiny --model pepnet-tiny --only shapes_6dof --epochs 20 --windows stream \
+    --out runs/ablation-stream
+$A --model baseline --model pepnet-tiny --only shapes_6dof --epochs 60 --out runs/ablation-epochs60
+$A --model baseline --model pepnet-tiny --only shapes_6dof --epochs 20 --init-seed 1 --out runs/spread-seed1
 # ablation: the squared loss of the authors' code, both kinds of network, shapes_6dof
 $PEPNET benchmark protocol data/bench11 --model pepnet-tiny --model baseline --only shapes_6dof --epochs 20 \
     --loss mse --threads "$THREADS" --out runs/ablation-mse
 # tables and learning curves
 $PEPNET benchmark protocol data/bench11 --model _ --out runs/protocol --report-only --plots docs/results/curves
+$PEPNET benchmark protocol data/bench11 --model _ --out runs/protocol --split novel --report-only \
+    --plots docs/results/curves/novel
 $PEPNET benchmark protocol data/bench11 --model _ --out runs/ablation-mse --report-only
 # the bundled model: the best point network of its scene
 $PEPNET benchmark bundle runs/protocol/random/pepnet-tiny/shapes_6dof/best.pt --assets pepnet/assets
