@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from client_support import CLIENTS, stream_windows
+from client_support import CLIENTS
 from pepnet_client import PoseClient, Window, Windower
 from pepnet_client.files import read_events
 from server_support import N, ServerThread, direct, real_windows
 from support import IJRR
-from test_client_resume import COUNT, KillAndRestart
+from test_client_resume import COUNT, drive_external_session
 
 BUILD = Path(os.environ.get("PEPNET_CPP_BUILD", CLIENTS.parent / "build" / "cpp"))
 E2E, DRIVER = BUILD / "tests" / "pepnet_client_e2e", BUILD / "tests" / "pepnet_resume_driver"
@@ -94,32 +94,8 @@ def test_docs_example_built_against_the_installed_sdk_streams_a_file(server):
 @pytest.mark.slow
 @pytest.mark.timeout(1500)  # 2,000 windows through the model on a loaded machine
 def test_cpp_session_sigterm_and_sigkill_mid_stream(tmp_path: Path):
-    events, expected = stream_windows(COUNT)
     windows = write_windows(tmp_path / "windows.json", real_windows())
-    servers = KillAndRestart()
-    lines = []
-    try:
-        env = {
-            "PEPNET_RESUME_TARGETS": f"{servers.a.target},{servers.b.target}",
-            "PEPNET_RESUME_WINDOWS": windows,
-            "PEPNET_RESUME_COUNT": str(COUNT),
-        }
-        with subprocess.Popen([str(DRIVER)], stdout=subprocess.PIPE, text=True, env=env) as driver:
-            assert driver.stdout is not None
-            for line in driver.stdout:
-                lines.append(json.loads(line))
-                servers.on_answer(len(lines))
-            assert driver.wait(60) == 0
-        *answers, last = lines
-        servers.check(last["stats"]["targets"])
-    finally:
-        servers.close()
-    assert all("pose" in a for a in answers), [a for a in answers if "pose" not in a][:3]
-    assert [a["seq"] for a in answers] == list(range(COUNT))  # each window once, in order, none lost
-    assert [a["t"] for a in answers] == [int(w["t"][-1]) for w in events]
-    np.testing.assert_allclose([a["pose"] for a in answers], expected, atol=1e-5)
-    stats = last["stats"]
-    assert last["pulled"] == list(range(COUNT))  # each window taken from the source once
+    stats = drive_external_session([str(DRIVER)], Path(windows))["stats"]
     assert stats["gave_up"] == 0 and stats["poses"] == COUNT
     assert stats["resent"] > 0  # the windows B had taken when it died went again to the restarted A
     assert stats["max_buffered"] <= 32

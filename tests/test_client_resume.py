@@ -109,41 +109,49 @@ def test_sigterm_and_sigkill_mid_stream_every_window_answered_exactly_once():
 def test_typescript_session_sigterm_and_sigkill_mid_stream(tmp_path: Path):
     from server_support import real_windows as distinct
 
-    events, expected = stream_windows(COUNT)
     (tmp_path / "windows.json").write_text(
         json.dumps([{k: v.tolist() for k, v in w.items()} for w in distinct()])
     )
+    env = {"PATH": str(Path(NODE).parent)}  # type: ignore[arg-type]
+    last = drive_external_session([str(NODE), str(DRIVER)], tmp_path / "windows.json", env)
+    stats = last["stats"]
+    assert stats["gaveUp"] == 0 and stats["poses"] == COUNT
+    assert stats["resent"] > 0 and stats["maxBuffered"] <= 32
+
+
+def drive_external_session(argv: list[str], windows: Path, env: dict[str, str] | None = None) -> dict:
+    """Run another SDK's resume driver (TypeScript, C++) through a kill and a restart; check its poses.
+
+    The driver streams COUNT windows to the targets in PEPNET_RESUME_TARGETS and prints one JSON line
+    per answer ({"seq", "t", "pose"}), then a last line with its session's "stats" and "pulled".
+    Returns that last line for the SDK's own stats names.
+    """
+    events, expected = stream_windows(COUNT)
     servers = KillAndRestart()
     lines = []
     try:
         env = {
-            "PATH": str(Path(NODE).parent),  # type: ignore[arg-type]
+            **(env or {}),
             "PEPNET_RESUME_TARGETS": f"{servers.a.target},{servers.b.target}",
-            "PEPNET_RESUME_WINDOWS": str(tmp_path / "windows.json"),
+            "PEPNET_RESUME_WINDOWS": str(windows),
             "PEPNET_RESUME_COUNT": str(COUNT),
         }
-        with subprocess.Popen([str(NODE), str(DRIVER)], stdout=subprocess.PIPE, text=True, env=env) as node:
-            assert node.stdout is not None
-            for line in node.stdout:
+        with subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, env=env) as driver:
+            assert driver.stdout is not None
+            for line in driver.stdout:
                 lines.append(json.loads(line))
                 servers.on_answer(len(lines))
-            assert node.wait(60) == 0
+            assert driver.wait(60) == 0
         *answers, last = lines
         servers.check(last["stats"]["targets"])
     finally:
         servers.close()
     assert all("pose" in a for a in answers), [a for a in answers if "pose" not in a][:3]
-    assert [a["seq"] for a in answers] == list(range(COUNT))
+    assert [a["seq"] for a in answers] == list(range(COUNT))  # each window once, in order, none lost
     assert [a["t"] for a in answers] == [int(w["t"][-1]) for w in events]
     np.testing.assert_allclose([a["pose"] for a in answers], expected, atol=1e-5)
-    stats = last["stats"]
-    assert last["pulled"] == list(range(COUNT))
-    assert (
-        stats["gaveUp"] == 0
-        and stats["poses"] == COUNT
-        and stats["resent"] > 0
-        and stats["maxBuffered"] <= 32
-    )
+    assert last["pulled"] == list(range(COUNT))  # each window taken from the source once
+    return last
 
 
 @pytest.fixture(scope="module")
