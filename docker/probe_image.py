@@ -6,9 +6,10 @@ calls this with the project's venv (it needs pepnet's stubs, onnxruntime and tri
 
 CONFIG.json is what `buildah inspect --type image` prints (the Docker config in it is used).
 The container: a private mount and PID namespace (`unshare --mount --pid`), the root file system
-bind-mounted read-only, /proc, a tmpfs /tmp and a minimal /dev, then `chroot --userspec` as the
-image's USER into its WORKDIR with only the image's ENV, running its ENTRYPOINT plus flags: the
-ports (as flags, so the health check must follow them) and `--host 127.0.0.1` (loopback only).
+bind-mounted read-only, /proc, a tmpfs /tmp and a minimal /dev (with a tmpfs /dev/shm), then
+`chroot --userspec` as the image's USER into its WORKDIR with only the image's ENV, running its
+ENTRYPOINT plus flags: the ports (as flags, so the health check must follow them) and
+`--host 127.0.0.1` (loopback only).
 
 Checks: the HEALTHCHECK kept in the image (buildah's --format docker) and passing; readiness; one
 real IJRR window over REST, pepnet gRPC and KServe v2 gRPC (tritonclient) equal to onnxruntime
@@ -66,6 +67,8 @@ for d in null zero full random urandom; do
   touch "$R/dev/$d"
   mount --bind "/dev/$d" "$R/dev/$d"
 done
+mkdir "$R/dev/shm"  # as Docker and Kubernetes give a container: the parser pool's semaphores live there
+mount -t tmpfs -o size=64m,mode=1777,nosuid,nodev tmpfs "$R/dev/shm"
 mount -o remount,bind,ro "$R"
 exec chroot --userspec="$U" "$R" /usr/bin/env -i -C "$W" "$@"
 """

@@ -24,6 +24,22 @@ from pepnet.server.settings import ServerSettings
 from pepnet.server.validation import Limits, Window
 
 log = logging.getLogger("pepnet.server")
+
+
+def _parse_pool(workers: int) -> ParsePool | None:
+    """Parser processes, or None (big bodies parsed in the server's own thread) where there can be none."""
+    if not workers:
+        return None
+    try:
+        return ParsePool(workers)
+    except OSError as err:  # no /dev/shm for the pool's semaphores (minimal sandboxes), no processes
+        log.warning(
+            "parser processes unavailable: big JSON bodies are parsed in the server process",
+            extra={"error": str(err)},
+        )
+        return None
+
+
 T = TypeVar("T")
 
 
@@ -88,7 +104,7 @@ class Engine:
         self.budget = Budget(settings.memory_budget_bytes, self.metrics)
         # one thread: big bodies are parsed one at a time, and the loop waits for the GIL behind one
         self._parser = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pepnet-parse")
-        self.parsers = ParsePool(settings.parse_workers) if settings.parse_workers else None
+        self.parsers = _parse_pool(settings.parse_workers)
         self.state = State.LOADING
         self.watchers: list[Callable[[State], Awaitable[None]]] = []  # e.g. the gRPC health service
         self.stopping = asyncio.Event()  # set when the doors stop taking new work; open streams end

@@ -137,6 +137,28 @@ def test_a_parser_process_killed_mid_body_gets_a_503_and_is_replaced(server):
     assert pool.pids() and pid not in pool.pids()
 
 
+def test_without_parser_processes_the_server_parses_big_bodies_itself(monkeypatch, caplog):
+    """Where the pool cannot start (no /dev/shm for its semaphores, as in a minimal sandbox), the server
+    still serves: big bodies are parsed in its own thread, with one warning."""
+
+    def no_semaphores(workers: int) -> ParsePool:
+        raise FileNotFoundError(2, "No such file or directory")
+
+    monkeypatch.setattr("pepnet.server.engine.ParsePool", no_semaphores)
+    s = ServerThread(max_events=65536)
+    try:
+        assert s.engine.parsers is None
+        assert any("parser processes unavailable" in r.getMessage() for r in caplog.records)
+        window = big_window(40_000)
+        body = orjson.dumps({"windows": [{k: v.tolist() for k, v in window.items()}]})
+        assert len(body) > s.engine.settings.parse_offload_bytes
+        answer = post(s, body)
+        assert answer.status_code == 200, answer.text
+        assert parses(s, "process") == 0 and parses(s, "thread") >= 1
+    finally:
+        s.stop()
+
+
 def test_a_parser_process_that_died_idle_is_replaced_before_the_next_body():
     async def main() -> None:
         pool = ParsePool(1)
