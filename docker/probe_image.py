@@ -98,10 +98,16 @@ def check(ok: object, what: str) -> None:
     print(f"probe: ok: {what}", flush=True)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def free_ports(n: int) -> list[int]:
+    """n distinct free ports: all held open at once, or the kernel may hand out one port twice."""
+    sockets = [socket.socket() for _ in range(n)]
+    try:
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [int(s.getsockname()[1]) for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
 
 
 def tree_bytes(root: Path) -> int:
@@ -262,7 +268,7 @@ def probe(rootfs: Path, config: dict[str, Any], max_mb: float) -> None:
     uid, gid = (int(x) for x in (config.get("User") or "0:0").split(":"))
     check(uid != 0 and gid != 0, f"USER {uid}:{gid} is not root")
 
-    http_port, grpc_port = free_port(), free_port()
+    http_port, grpc_port = free_ports(2)
     args = ["--http-port", str(http_port), "--grpc-port", str(grpc_port), "--host", "127.0.0.1"]
     box = Container(rootfs, config, args, {"PEPNET_INTRA_OP_THREADS": "1", "PEPNET_GRACE_PERIOD_S": "10"})
     base, target = f"http://127.0.0.1:{http_port}", f"127.0.0.1:{grpc_port}"
