@@ -4,23 +4,17 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import torch
+from client_support import free_port
 from train_support import tiny_sequence
 
 from pepnet.model.checkpoint import load_checkpoint
 from pepnet.model.networks import create
 from pepnet.model.train import seed_everything
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_two_gloo_processes_keep_identical_weights(tmp_path: Path) -> None:
