@@ -208,7 +208,10 @@ def test_windows_given_up_after_their_deadline_are_reported_by_seq():
     gone = Server()  # ports nobody listens on
     with PoseClient(grpc_target=gone.target) as client:
         t0 = time.monotonic()
-        answers = list(client.stream(iter(windows), window_timeout_s=0.5, max_in_flight=8))
+        # retried quickly: the bound below times the give-ups, not the reconnect pace
+        answers = list(
+            client.stream(iter(windows), window_timeout_s=0.5, max_in_flight=8, backoff=Backoff(max_s=0.1))
+        )
     assert time.monotonic() - t0 < 10
     assert [(type(a), a.seq) for a in answers] == [(PoseError, w.seq) for w in windows]
     assert all(isinstance(a, PoseError) and a.reason == "gave_up" for a in answers)

@@ -212,6 +212,7 @@ TEST(Stream, WindowsGivenUpAfterTheirDeadlineAreReportedBySeq) {
   pepnet::StreamOptions options;
   options.window_timeout_s = 0.5;
   options.max_in_flight = 8;
+  options.backoff.max_s = 0.1;  // a dead server is retried quickly: the bound below times the give-ups
   const std::vector<pepnet::Window> five(windows.begin(), windows.begin() + 5);
   const auto start = Clock::now();
   pepnet::StreamSession session = client.stream(pepnet::windows_of(five), options);

@@ -80,7 +80,7 @@ test("StreamSession against a real server", { skip }, async (t) => {
     const gone = new PoseClient({ grpcTarget: "127.0.0.1:9" });
     const started = Date.now();
     const answers: (Pose | PoseError)[] = [];
-    for await (const a of gone.stream(windows, { windowTimeoutMs: 500 })) answers.push(a);
+    for await (const a of gone.stream(windows, { windowTimeoutMs: 500, backoff: { maxMs: 100 } })) answers.push(a);
     assert.ok(Date.now() - started < 10_000);
     assert.deepEqual(answers.map((a) => [a instanceof PoseError && a.reason, a.seq]), windows.map((w) => ["gave_up", w.seq]));
     const session = gone.stream(windows, { windowTimeoutMs: null, timeoutMs: 800 });

@@ -15,7 +15,7 @@ from google.protobuf import json_format
 from pepnet_client.pose import Pose, PoseError, retry_after
 from pepnet_client.proto_gen import pose_service_pb2 as pb
 from pepnet_client.proto_gen import pose_service_pb2_grpc as pb_grpc
-from pepnet_client.session import StreamSession
+from pepnet_client.session import Backoff, StreamSession
 from pepnet_client.windower import Window
 
 PROTOBUF = "application/x-protobuf"
@@ -127,8 +127,9 @@ class Base(Generic[Http]):
         busy = err.reason in BUSY or err.http_status in (429, 503)
         if not busy or attempt >= self.retries:
             return None
-        backoff = min(2.0, 0.05 * 2**attempt) * self._rng.uniform(0.8, 1.2)
-        return max(backoff, (err.retry_after_s or 0.0) * self._rng.uniform(1.0, 1.2))
+        return max(
+            Backoff().delay(attempt + 1, self._rng), (err.retry_after_s or 0.0) * self._rng.uniform(1.0, 1.2)
+        )
 
     def _http_client(self) -> Http:
         if self._http is None:
