@@ -12,6 +12,7 @@ from train_support import tiny_sequence
 from pepnet.export.metadata import read_metadata
 from pepnet.model import benchmark
 from pepnet.model.checkpoint import load_checkpoint
+from pepnet.model.data.windows import WINDOW_KINDS
 from pepnet.model.train import TrainConfig, train
 
 
@@ -56,4 +57,5 @@ def test_the_bundled_model_is_scene_specific_and_names_its_scene() -> None:
 
     meta = read_metadata(BUNDLED_MODEL)
     assert meta.scene in {s.name for s in benchmark.SEQUENCES}
-    assert meta.training_data["windows"] == "pose" and len(meta.training_data["sequences"]) == 1
+    # trained on one scene's windows of a kind the trainer cuts (so `pepnet evaluate` re-derives them)
+    assert meta.training_data["windows"] in WINDOW_KINDS and len(meta.training_data["sequences"]) == 1
