@@ -249,6 +249,26 @@ def ascending(g: GraphBuilder, values: str, k: int, axis: int = -1, sort: bool =
     return out[0], out[1]
 
 
+def nearest_in_index_order(g: GraphBuilder, distances: str, k: int, rows: int) -> str:
+    """The k smallest of each row of distances [rows, B, M], as their indices in ascending order.
+
+    Ties at the kth distance T go to the lower indices (a stable sort's choice) in every runtime, also
+    in one whose TopK keeps another of the tied points (OpenVINO keeps the higher index): TopK gives
+    only T; the answer is every point closer than T and the first (k - their count) points at T, a mask
+    whose NonZero lists exactly k indices per row, in row-major (index) order.
+    """
+    values, _ = ascending(g, distances, k, sort=False)
+    kth = g.op("ReduceMax", values, g.ints(-1), keepdims=1)  # [rows, B, 1]
+    closer = g.op("Less", distances, kth)
+    tied = g.op("Equal", distances, kth)
+    # places left for the tied points: the ties among the k values (>= 1)
+    free = g.op("ReduceSum", g.op("Cast", g.op("Equal", values, kth), to=TensorProto.FLOAT), g.ints(-1))
+    rank = g.op("CumSum", g.op("Cast", tied, to=TensorProto.FLOAT), g.const(-1, np.int64))  # 1, 2, ... at T
+    keep = g.op("Or", closer, g.op("And", tied, g.op("LessOrEqual", rank, free)))
+    flat = g.op("Gather", g.op("NonZero", keep), g.const(2, np.int64), axis=0)  # [rows * B * k], last axis
+    return g.op("Reshape", flat, g.ints(rows, -1, k))
+
+
 def rows_in_time_order(g: GraphBuilder, nearest: str, sort: str, b: Batch, size: int, k: int) -> str:
     """nearest [S, B, K] in FPS order, sort [B, S] (position -> FPS rank) -> [B, S, K] in time order.
 
@@ -271,7 +291,10 @@ def sampling_graph(g: GraphBuilder, events: str, config: PEPNetConfig) -> tuple[
     points = g.op("Transpose", stacked, perm=[1, 2, 0])  # [B, N, 3]
     counts, n, k = config.centroids, config.num_points, config.k
     b = batch_facts(g, stacked, n)
-    order, rows = farthest_point_rows(g, stacked, counts[0], b)  # [B, S1], [S1, B, N]; row i: order[:, i]
+    weighed = stacked  # the coordinates PEPNet samples in (weigh_time); the network scales its own input
+    if config.t_scale != 1:
+        weighed = g.op("Mul", stacked, g.const(np.array([1, 1, config.t_scale]).reshape(3, 1, 1), np.float32))
+    order, rows = farthest_point_rows(g, weighed, counts[0], b)  # [B, S1], [S1, B, N]; row i: order[:, i]
 
     samples: list[tuple[str, str]] = []
     previous_set = None  # original indices of the previous stage's points, sorted [B, S_prev]
@@ -291,8 +314,7 @@ def sampling_graph(g: GraphBuilder, events: str, config: PEPNetConfig) -> tuple[
         else:  # the columns of the previous stage's points: [S, B, S_prev], one Gather on [S, B * N]
             flat_rows = g.op("Reshape", own_rows, g.ints(size, -1))
             distances = g.op("Gather", flat_rows, g.op("Add", previous_set, b.offsets), axis=1)
-        _, nearest = ascending(g, distances, k, sort=False)  # [S, B, K], rows in FPS order
-        nearest, _ = ascending(g, nearest, k)  # neighbours in time order
+        nearest = nearest_in_index_order(g, distances, k, size)  # [S, B, K], rows in FPS order
         samples.append((centroids, rows_in_time_order(g, nearest, sort, b, size, k)))
         previous_set, previous_sort = members, sort
     return points, samples

@@ -5,6 +5,7 @@ Torch-free so that the exporter, the server and `pepnet info` can all read it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 POOLS = ("attention", "max")
@@ -28,6 +29,9 @@ class PEPNetConfig:
     # Ablations (docs/RESULTS.md); the defaults are the paper's network.
     pool: str = "attention"  # how a stage pools its K neighbours: attention or max
     temporal: str = "lstm"  # the last stage's steps: lstm (A-Bi-LSTM) or none (attention pooling only)
+    # t's weight against x and y, in the sampling distances and the first stage's input; a power of
+    # two, so that the scaled coordinates are exact and the export's indices stay PyTorch's
+    t_scale: float = 1.0
 
     def __post_init__(self) -> None:
         stages = {len(self.widths), len(self.centroids), len(self.local_blocks), len(self.global_blocks)}
@@ -38,6 +42,8 @@ class PEPNetConfig:
             if not self.k <= c <= previous:
                 raise ValueError(f"centroids: each stage needs k <= centroids <= previous points, got {c}")
             previous = c
+        if not (self.t_scale > 0 and math.frexp(self.t_scale)[0] == 0.5):
+            raise ValueError(f"t_scale: must be a power of two (0.25, 0.5, 1, 2, ...), got {self.t_scale!r}")
         for name, allowed in (("pool", POOLS), ("temporal", TEMPORALS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: must be one of {list(allowed)}, got {getattr(self, name)!r}")

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pepnet.model.config import PEPNetConfig
-from pepnet.model.sampling import Samples, gather_points, sample_stages
+from pepnet.model.sampling import Samples, gather_points, sample_stages, weigh_time
 
 
 class LinearBN(nn.Module):
@@ -154,11 +154,11 @@ class PEPNet(nn.Module):
 
     def sample(self, points: torch.Tensor) -> Samples:
         """points [B, N, 3] -> per stage (centroids [B, S], neighbours [B, S, K]), in time order."""
-        return sample_stages(points, self.config.centroids, self.config.k)
+        return sample_stages(weigh_time(points, self.config.t_scale), self.config.centroids, self.config.k)
 
     def forward_sampled(self, points: torch.Tensor, samples: Samples) -> tuple[torch.Tensor, torch.Tensor]:
         """The network on given sampling indices (from sample): pose [B, 6] and attention [B, S3]."""
-        feats = points
+        feats = weigh_time(points, self.config.t_scale)
         for stage, (centre_idx, neighbours) in zip(self.stages, samples, strict=True):
             feats = stage(feats, centre_idx, neighbours)  # [B, S, D]
         seq = self.lstm(feats)[0] if self.lstm is not None else feats  # [B, S3, 2H], in time order

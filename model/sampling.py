@@ -94,6 +94,14 @@ def nested_centroids(xyz: torch.Tensor, counts: tuple[int, ...]) -> list[torch.T
     return stages
 
 
+def weigh_time(points: torch.Tensor, t_scale: float) -> torch.Tensor:
+    """points [B, N, 3] with t multiplied by t_scale (a power of two: exact), the coordinates the
+    network samples and reads (PEPNetConfig.t_scale)."""
+    if t_scale == 1:
+        return points
+    return points * torch.tensor([1.0, 1.0, t_scale], dtype=points.dtype, device=points.device)
+
+
 Samples = list[tuple[torch.Tensor, torch.Tensor]]  # per stage: centroids [B, S], neighbours [B, S, K]
 
 

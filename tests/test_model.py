@@ -122,6 +122,27 @@ def test_ablation_values_are_checked(key, value):
         PEPNetConfig(name="bad", **{key: value})
 
 
+def test_ablation_t_scale_weighs_time_in_sampling_and_input():
+    """t_scale = 4: the network samples and reads (x, y, 4 t); a power of two, so exactly that."""
+    points = torch.from_numpy(real_windows(2))
+    weighed = PEPNet(PEPNetConfig(name="t4", widths=(16, 32, 64), t_scale=4.0)).eval()
+    plain = PEPNet(PEPNetConfig(name="t1", widths=(16, 32, 64))).eval()
+    scaled = points * torch.tensor([1.0, 1.0, 4.0])
+    for (c, n), (c_want, n_want) in zip(weighed.sample(points), plain.sample(scaled), strict=True):
+        assert torch.equal(c, c_want) and torch.equal(n, n_want)
+    pairs = zip(weighed.sample(points), plain.sample(points), strict=True)
+    assert any(not torch.equal(a[1], b[1]) for a, b in pairs)  # other neighbourhoods than unweighed
+    plain.load_state_dict(weighed.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(weighed(points), plain(scaled), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("value", [0.0, -2.0, 3.0, 0.3])
+def test_ablation_t_scale_must_be_a_power_of_two(value):
+    with pytest.raises(ValueError, match="t_scale: must be a power of two"):
+        PEPNetConfig(name="bad", t_scale=value)
+
+
 def test_ablation_changes_are_kept_by_the_checkpoint(tmp_path):
     from pepnet.model import networks
     from pepnet.model.checkpoint import LabelStats, load_checkpoint, save_checkpoint

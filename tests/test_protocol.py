@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -19,7 +20,6 @@ from pepnet.model.data.samples import as_samples, window_samples
 from pepnet.model.data.windows import pose_windows
 from pepnet.model.loss import PoseLoss
 from pepnet.model.pepnet import PEPNet
-from pepnet.model.sampling import sample_stages
 from pepnet.model.train import TrainConfig, attach_samples, prepare_sequences, window_dataset
 
 
@@ -31,13 +31,16 @@ def _points(seq, bounds) -> torch.Tensor:
     )
 
 
-def test_cached_sampling_indices_are_those_of_the_forward_pass_and_load_from_the_cache(monkeypatch) -> None:
+@pytest.mark.parametrize("t_scale", [1.0, 2.0])  # t weighed (an ablation): its own cache entry
+def test_cached_sampling_indices_are_those_of_the_forward_pass_and_load_from_the_cache(
+    monkeypatch, t_scale
+) -> None:
     seq = load_sequence(tiny_sequence())
     bounds = pose_windows(seq, 1024)[:5]
-    config = get_config("pepnet-tiny")
+    config = dataclasses.replace(get_config("pepnet-tiny"), t_scale=t_scale)
     cached = window_samples(seq, bounds, config, batch_size=2)  # two batches and a remainder
     assert all(a.dtype == np.int16 and len(a) == 5 for a in cached)
-    want = sample_stages(_points(seq, bounds), config.centroids, config.k)
+    want = PEPNet(config).sample(_points(seq, bounds))
     for (c, n), (gc, gn) in zip(want, as_samples([torch.from_numpy(a) for a in cached]), strict=True):
         assert torch.equal(c, gc) and torch.equal(n, gn)
 

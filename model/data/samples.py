@@ -19,7 +19,7 @@ from pepnet.events import window_points
 from pepnet.model.config import PEPNetConfig
 from pepnet.model.data import cache
 from pepnet.model.data.types import Sequence
-from pepnet.model.sampling import Samples, sample_stages
+from pepnet.model.sampling import Samples, sample_stages, weigh_time
 
 WindowSamples = list[npt.NDArray[np.int16]]  # [centroids_1, neighbours_1, centroids_2, ...], each [W, ...]
 
@@ -31,8 +31,9 @@ def window_samples(
     bounds = np.asarray(bounds, dtype=np.int64)
     path = key = None
     if sequence.cache_key is not None and sequence.cache_dir is not None:
+        scale = () if config.t_scale == 1 else (config.t_scale,)  # keeps the unscaled caches' keys
         key = cache.combine(
-            sequence.cache_key, cache.digest(bounds), config.num_points, config.centroids, config.k
+            sequence.cache_key, cache.digest(bounds), config.num_points, config.centroids, config.k, *scale
         )
         path = sequence.cache_dir / f"samples-n{config.num_points}-{key[:8]}{cache.SUFFIX}"
         if (hit := cache.load(path, key)) is not None:
@@ -48,7 +49,9 @@ def window_samples(
                     for a, b in bounds[first : first + batch_size]
                 ]
             )
-            stages = sample_stages(torch.from_numpy(points), config.centroids, config.k)
+            stages = sample_stages(
+                weigh_time(torch.from_numpy(points), config.t_scale), config.centroids, config.k
+            )
             parts.append([i.numpy().astype(np.int16) for pair in stages for i in pair])
     arrays = [np.concatenate(column) for column in zip(*parts, strict=True)] if parts else []
     if path is not None and key is not None:
