@@ -65,6 +65,9 @@ class TrainConfig:
     loss: str = "norm"  # norm (the paper's ||.||_2 terms) or mse (squared, as the authors' code)
     amp: bool = False  # bf16 autocast for the forward pass (CPUs with AMX, recent GPUs)
     arch: dict = field(default_factory=dict)  # changes to the network's config (ablations): {"pool": "max"}
+    # augmentation (point networks): Gaussian noise of this std on the training points' normalised
+    # (x, y, t), drawn per step after sampling, so the cached neighbourhoods stay those of the events
+    jitter: float = 0.0
     test_fraction: float = 0.3
     val_fraction: float = 0.1  # of the training windows
     max_windows: int | None = None  # per sequence, evenly spaced; None keeps all
@@ -100,6 +103,12 @@ class TrainConfig:
                 raise ValueError(f"{name}: must be at least 1, got {getattr(self, name)}")
         if self.batch_size < 2:
             raise ValueError("batch_size: BatchNorm needs at least 2 windows per batch")
+        if not 0 <= self.jitter < 0.1:
+            raise ValueError(
+                f"jitter: must be >= 0 and below 0.1 (a std on coordinates in [0, 1]), got {self.jitter}"
+            )
+        if self.jitter and self.model in networks.BASELINES:
+            raise ValueError(f"jitter: applies to the point networks only, not to {self.model!r}")
 
     @property
     def run_seed(self) -> int:
@@ -413,6 +422,7 @@ def fit_epoch(run: Run, epoch: int) -> dict:
         run.procs,
         f"epoch {epoch}/{cfg.epochs}",
         cfg.amp,
+        cfg.jitter,
     )
     run.scheduler.step()
     return record
@@ -450,7 +460,16 @@ def end_epoch(run: Run, record: dict) -> None:
 
 
 def _train_epoch(
-    model, loader, optimiser, loss_fn, key: str, standard, procs: Processes, desc: str, amp: bool = False
+    model,
+    loader,
+    optimiser,
+    loss_fn,
+    key: str,
+    standard,
+    procs: Processes,
+    desc: str,
+    amp: bool = False,
+    jitter: float = 0.0,
 ) -> dict:
     """One pass over this process's share of the training windows: its mean loss and the throughput."""
     mean, std = standard
@@ -458,6 +477,8 @@ def _train_epoch(
     bar = tqdm(loader, desc=desc, unit="batch", disable=not procs.main, mininterval=2)
     for item in bar:
         x = item[key].to(procs.device)
+        if jitter:
+            x = x + jitter * torch.randn_like(x)  # seeded per epoch above: reproducible, also resumed
         target = (item["target"].to(procs.device) - mean) / std
         with torch.autocast(procs.device.type, dtype=torch.bfloat16, enabled=amp):
             pred = model(x, *batch_samples(item, procs.device))

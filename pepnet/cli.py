@@ -247,6 +247,10 @@ def benchmark_protocol(
         int | None,
         typer.Option(help="Seed of the weights and batches alone (same split): run-to-run spread."),
     ] = None,
+    jitter: Annotated[
+        float,
+        typer.Option(help="Std of noise on the training points' normalised coordinates (augmentation)."),
+    ] = 0.0,
     report_only: Annotated[bool, typer.Option(help="Only print the table of what is finished.")] = False,
     plots: Annotated[str | None, typer.Option(help="Write learning curves per sequence here.")] = None,
 ) -> None:
@@ -261,7 +265,7 @@ def benchmark_protocol(
         else:
             changes = dict(_key_value(a, "arch") for a in arch or [])
             options = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling, "arch": changes}
-            options["init_seed"] = init_seed
+            options |= {"init_seed": init_seed, "jitter": jitter}
             result = protocol.run(benchmark, out, models, split, epochs, only, windows, **options)
         # the table shows the models named (and the references); a report of all of them otherwise
         shown = [m for m in models if m in result]

@@ -131,7 +131,7 @@ def test_protocol_trains_one_network_per_sequence_and_model_and_resumes(tmp_path
     assert protocol.run(bench, out, ["baseline-tiny", "pepnet-tiny"], "random", 1, **options) == result
 
 
-def test_protocol_command_applies_arch_and_window_changes(tmp_path: Path) -> None:
+def test_protocol_command_applies_arch_window_and_jitter_changes(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
     from pepnet.cli import app
@@ -149,13 +149,14 @@ def test_protocol_command_applies_arch_and_window_changes(tmp_path: Path) -> Non
         "--windows",
         "stream",
     ]
-    args += ["--out", str(tmp_path / "runs"), "--threads", "1", "--arch", "pool=max", "--arch", "k=16"]
+    args += ["--out", str(tmp_path / "runs"), "--threads", "1", "--jitter", "0.002"]
+    args += ["--arch", "pool=max", "--arch", "k=16"]
     done = CliRunner().invoke(app, args)
     assert done.exit_code == 0, done.output
     run = tmp_path / "runs/random/pepnet-tiny/shapes_6dof"
     ckpt = torch.load(run / "best.pt", weights_only=True)
     assert (ckpt["config"]["pool"], ckpt["config"]["k"], ckpt["config"]["temporal"]) == ("max", 16, "lstm")
-    assert ckpt["data_summary"]["windows"] == "stream"
+    assert ckpt["data_summary"]["windows"] == "stream" and ckpt["extra"]["train_config"]["jitter"] == 0.002
     # the references are scored on the same (stream) test windows as the network
     tested = json.loads((run / "metrics.json").read_text())["sequences"]["shapes_6dof"]["windows"]
     constant = tmp_path / "runs/random/constant/shapes_6dof/metrics.json"

@@ -97,6 +97,22 @@ def test_init_seed_changes_the_run_but_not_the_split(tmp_path: Path) -> None:
         torch.testing.assert_close(again.state_dict()[k], v, rtol=0, atol=0, msg=k)
 
 
+def test_jitter_augments_the_training_points_reproducibly(tmp_path: Path) -> None:
+    seq = [str(tiny_sequence())]
+
+    def run(name: str, jitter: float) -> list[dict]:
+        train(TrainConfig(sequences=seq, out=str(tmp_path / name), epochs=1, jitter=jitter, **SMALL))
+        return load_checkpoint(tmp_path / name / "last.pt").extra["history"]
+
+    plain, noisy, again = run("a", 0.0), run("b", 0.01), run("c", 0.01)
+    assert noisy[0]["train_loss"] != plain[0]["train_loss"]  # other inputs, same weights and batches
+    assert again[0]["train_loss"] == noisy[0]["train_loss"]  # the noise is seeded
+    with pytest.raises(ValueError, match="jitter: must be >= 0"):
+        TrainConfig(jitter=-0.01)
+    with pytest.raises(ValueError, match="jitter: applies to the point networks only"):
+        TrainConfig(model="baseline", jitter=0.01)
+
+
 def test_baseline_fits_its_training_windows(tmp_path: Path) -> None:
     cfg = TrainConfig(sequences=[str(tiny_sequence())], out=str(tmp_path / "b"), model="baseline", epochs=12,
                       lr=3e-3, **SMALL)  # fmt: skip
