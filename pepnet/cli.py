@@ -264,8 +264,8 @@ def benchmark_protocol(
             result = protocol.report(Path(out) / split)
         else:
             changes = dict(_key_value(a, "arch") for a in arch or [])
-            options = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling, "arch": changes}
-            options |= {"init_seed": init_seed, "jitter": jitter}
+            options: dict[str, object] = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling}
+            options |= {"arch": changes, "init_seed": init_seed, "jitter": jitter}
             result = protocol.run(benchmark, out, models, split, epochs, only, windows, **options)
         # the table shows the models named (and the references); a report of all of them otherwise
         shown = [m for m in models if m in result]
