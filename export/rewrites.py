@@ -67,7 +67,11 @@ class PortableStage(nn.Module):
         self.stage = stage
 
     def forward(
-        self, feats: torch.Tensor, centre_idx: torch.Tensor, neighbours: torch.Tensor
+        self,
+        feats: torch.Tensor,
+        centre_idx: torch.Tensor,
+        neighbours: torch.Tensor,
+        xyz: torch.Tensor | None = None,
     ) -> torch.Tensor:
         st = self.stage
         s, k, c = st.centroids, st.k, st.affine.alpha.numel()  # Python ints: constant shapes in the graph
@@ -80,8 +84,13 @@ class PortableStage(nn.Module):
         if st.transfer is not None:
             assert isinstance(st.transfer, nn.Linear)  # folded
             w = st.transfer.weight
-            x = F.linear(offsets, w[:, :c], st.transfer.bias).reshape(-1, k, d)
-            x = F.relu(x + F.linear(centre.reshape(-1, c), w[:, c:]).unsqueeze(1)).reshape(-1, d)
+            x = F.linear(offsets, w[:, :c], st.transfer.bias)
+            if st.xyz:  # Stage.forward's xyz offsets, the last 3 input channels
+                assert xyz is not None
+                moved = gather_points(xyz, neighbours) - gather_points(xyz, centre_idx).unsqueeze(2)
+                x = x + F.linear(moved.reshape(-1, 3), w[:, 2 * c :])
+            x = x.reshape(-1, k, d) + F.linear(centre.reshape(-1, c), w[:, c : 2 * c]).unsqueeze(1)
+            x = F.relu(x).reshape(-1, d)
         else:
             repeated = gather_points(feats, centre_idx.unsqueeze(-1).expand(-1, -1, k)).reshape(-1, c)
             x = torch.cat([offsets, repeated], dim=-1)

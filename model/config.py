@@ -32,6 +32,10 @@ class PEPNetConfig:
     # t's weight against x and y, in the sampling distances and the first stage's input; a power of
     # two, so that the scaled coordinates are exact and the export's indices stay PyTorch's
     t_scale: float = 1.0
+    # The paper's other reading of grouping (its Eq. [N', K, 3 + 2D]): the neighbours' (x, y, t)
+    # offsets from their centroid concatenated at every stage after the first; Algorithm 1 and the
+    # authors' code (the default) group features alone there.
+    stage_xyz: bool = False
 
     def __post_init__(self) -> None:
         stages = {len(self.widths), len(self.centroids), len(self.local_blocks), len(self.global_blocks)}

@@ -102,22 +102,33 @@ class Stage(nn.Module):
         n_global: int,
         bottleneck: float,
         pool: str = "attention",
+        xyz: bool = False,
     ):
         super().__init__()
-        self.centroids, self.k = centroids, k
+        self.centroids, self.k, self.xyz = centroids, k, xyz
         self.affine = GeometricAffine(d_in)
-        # Widths double from stage to stage, so concatenating the centroid
-        # already gives d_out channels; only a mismatch (stage 1) needs a layer.
-        self.transfer = LinearBN(2 * d_in, d_out) if 2 * d_in != d_out else None
+        # Widths double from stage to stage, so concatenating the centroid already gives d_out
+        # channels; only a mismatch (stage 1, or the xyz offsets appended) needs a layer.
+        grouped = 2 * d_in + (3 if xyz else 0)
+        self.transfer = LinearBN(grouped, d_out) if grouped != d_out else None
         self.local = nn.Sequential(*[ResidualBlock(d_out, bottleneck) for _ in range(n_local)])
         self.pool = AttentionPool(d_out) if pool == "attention" else MaxPool()
         self.glob = nn.Sequential(*[ResidualBlock(d_out, bottleneck) for _ in range(n_global)])
 
     def forward(
-        self, feats: torch.Tensor, centre_idx: torch.Tensor, neighbours: torch.Tensor
+        self,
+        feats: torch.Tensor,
+        centre_idx: torch.Tensor,
+        neighbours: torch.Tensor,
+        xyz: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        # feats [B, N, C], centre_idx [B, S] and neighbours [B, S, K] index the N points, ascending
+        # feats [B, N, C] and xyz [B, N, 3] (for self.xyz) of the N points; centre_idx [B, S] and
+        # neighbours [B, S, K] index them, ascending
         x = self.affine(gather_points(feats, neighbours), gather_points(feats, centre_idx))  # [B, S, K, 2C]
+        if self.xyz:
+            assert xyz is not None
+            offsets = gather_points(xyz, neighbours) - gather_points(xyz, centre_idx).unsqueeze(2)
+            x = torch.cat([x, offsets], dim=-1)  # [B, S, K, 2C + 3]
         if self.transfer is not None:
             x = F.relu(self.transfer(x))  # [B, S, K, D]
         x = self.local(x)
@@ -131,9 +142,10 @@ class PEPNet(nn.Module):
         self.config = c = config
         d_ins = (3, *c.widths[:-1])
         self.stages = nn.ModuleList(
-            Stage(d_in, d_out, s, c.k, nl, ng, c.bottleneck, c.pool)
-            for d_in, d_out, s, nl, ng in zip(
-                d_ins, c.widths, c.centroids, c.local_blocks, c.global_blocks, strict=True
+            # stage 1's features are the coordinates already: xyz offsets from stage 2 on
+            Stage(d_in, d_out, s, c.k, nl, ng, c.bottleneck, c.pool, c.stage_xyz and i > 0)
+            for i, (d_in, d_out, s, nl, ng) in enumerate(
+                zip(d_ins, c.widths, c.centroids, c.local_blocks, c.global_blocks, strict=True)
             )
         )
         # temporal = "none" (ablation) pools the last stage's steps without the Bi-LSTM
@@ -158,9 +170,13 @@ class PEPNet(nn.Module):
 
     def forward_sampled(self, points: torch.Tensor, samples: Samples) -> tuple[torch.Tensor, torch.Tensor]:
         """The network on given sampling indices (from sample): pose [B, 6] and attention [B, S3]."""
-        feats = weigh_time(points, self.config.t_scale)
+        feats = xyz = weigh_time(points, self.config.t_scale)
         for stage, (centre_idx, neighbours) in zip(self.stages, samples, strict=True):
-            feats = stage(feats, centre_idx, neighbours)  # [B, S, D]
+            if self.config.stage_xyz:
+                feats = stage(feats, centre_idx, neighbours, xyz)  # [B, S, D]
+                xyz = gather_points(xyz, centre_idx)  # [B, S, 3]: the next stage's points
+            else:
+                feats = stage(feats, centre_idx, neighbours)
         seq = self.lstm(feats)[0] if self.lstm is not None else feats  # [B, S3, 2H], in time order
         pooled, attention = self.temporal(seq)  # [B, 2H], [B, S3]
         return self.head(pooled), attention

@@ -158,18 +158,18 @@ def test_full_variant_parity(tmp_path, windows):
     np.testing.assert_allclose(np.concatenate(out[:2], axis=1), pose, rtol=0, atol=1e-4)
 
 
-def test_weighed_time_is_exported_with_the_same_indices(tmp_path, windows):
-    """t_scale (t's weight against x, y; an ablation) goes into the exported sampling and network."""
-    plain = make_ckpt("pepnet-tiny")
-    ckpt = dataclasses.replace(plain, config=dataclasses.replace(plain.config, t_scale=0.5))
-    path = export_onnx(ckpt, tmp_path / "t-half.onnx", debug_indices=True)
+@pytest.mark.parametrize("change", [{"t_scale": 0.5}, {"stage_xyz": True}])
+def test_ablated_networks_export_exactly(tmp_path, windows, change):
+    """The ablations that change the sampling (t_scale) or the stages (stage_xyz) export too."""
+    config = dataclasses.replace(get_config("pepnet-tiny"), **change)
+    torch.manual_seed(0)
+    ckpt = dataclasses.replace(make_ckpt("pepnet-tiny"), config=config, state_dict=build(config).state_dict())
+    path = export_onnx(ckpt, tmp_path / "ablated.onnx", debug_indices=True)
     picked = windows[::4]
     out = run_batched(session(path), picked, 16)
     pose, indices = torch_reference(ckpt, picked)
     for name, got, want in zip(index_names(3), out[3:], indices, strict=True):
         np.testing.assert_array_equal(got, want, err_msg=name)
-    _, unweighed = torch_reference(plain, picked)
-    assert any(not np.array_equal(a, b) for a, b in zip(indices, unweighed, strict=True))
     np.testing.assert_allclose(np.concatenate(out[:2], axis=1), pose, rtol=0, atol=1e-4)
 
 

@@ -137,6 +137,22 @@ def test_ablation_t_scale_weighs_time_in_sampling_and_input():
         torch.testing.assert_close(weighed(points), plain(scaled), rtol=0, atol=0)
 
 
+def test_ablation_stage_xyz_appends_the_coordinate_offsets_after_stage_one():
+    config = PEPNetConfig(name="xyz", widths=(16, 32, 64), stage_xyz=True)
+    model = PEPNet(config).eval()
+    ins = [s.transfer.linear.in_features if s.transfer is not None else None for s in model.stages]
+    assert ins == [6, 2 * 16 + 3, 2 * 32 + 3]  # stage 1 reads the coordinates themselves
+    points = torch.from_numpy(real_windows(2))
+    centre, neighbours = model.sample(points)[1]  # stage 2: 256 of the 512 stage-1 points
+    feats, xyz = torch.randn(2, 512, 16), torch.rand(2, 512, 3)
+    with torch.no_grad():
+        out = model.stages[1](feats, centre, neighbours, xyz)
+        torch.testing.assert_close(model.stages[1](feats, centre, neighbours, xyz + 0.5), out)  # offsets
+        assert not torch.allclose(model.stages[1](feats, centre, neighbours, 2 * xyz), out)
+        assert torch.isfinite(model(points)).all()
+    assert count_parameters(model) > count_parameters(build("pepnet-tiny"))
+
+
 @pytest.mark.parametrize("value", [0.0, -2.0, 3.0, 0.3])
 def test_ablation_t_scale_must_be_a_power_of_two(value):
     with pytest.raises(ValueError, match="t_scale: must be a power of two"):
