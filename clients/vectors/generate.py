@@ -128,6 +128,18 @@ def cases() -> list[dict[str, Any]]:
     )
     big = 2**52 + np.arange(2 * n + 2) * 1000  # all eight bytes of t in use, still exact as a double
     out.append(case("large-timestamps", "2N+2 events near 2**52 us", synthetic(big, 3), n))
+    # t - t0 beyond int32 (the C++ SDK samples through int32 and redoes such windows in int64): one
+    # event exactly 2^31 us after its window's first, then a window of 2^38 + 12345 us steps (not
+    # representable in float32) from below zero to above it, then a narrow window again
+    start = -(2**40)
+    wide = np.concatenate(
+        [
+            start + np.append(np.arange(n - 1) * 3, [2**31, 2**31 + 1]),
+            start + 2**31 + 2 + np.arange(n + 1) * (2**38 + 12345),
+            2**40 + np.arange(n + 4) * 1000,
+        ]
+    )
+    out.append(case("wide-windows", "3N+5 events, t - t0 up to 2^41 us, across zero", synthetic(wide, 5), n))
     out.append(case("n-1", "N = 1: windows of two events", ijrr("boxes_rotation", 0, 7), 1))
     stream = ijrr("shapes_rotation", 0, 3 * n + 5)
     out.append(

@@ -194,6 +194,46 @@ TEST(Checks, ValuesTheOtherSdksRefuseToo) {
   EXPECT_THROW(pepnet::make_window(3, two, xy, xy), std::invalid_argument);  // lengths differ
 }
 
+// The windower checks int64 t in the windows it copies it to: a chunk refused for a t far into it,
+// after windows were cut from it, must leave the windower as it was, and the message must still
+// follow the order t, x, y, p.
+TEST(Checks, ARefusedChunkThatCompletesWindowsChangesNothing) {
+  const std::size_t n = 4, count = 23;  // a tail of 3, then a chunk of 20: 4 windows and a tail of 3
+  std::vector<int64_t> t(count);
+  std::vector<uint16_t> x(count), y(count);
+  for (std::size_t i = 0; i < count; ++i) t[i] = 10 * i, x[i] = i, y[i] = 2 * i;
+  std::vector<int64_t> bad_t = part(t, 3, count);
+  bad_t[17] = pepnet::kMaxT + 1;  // in the tail after the 4 windows
+  std::vector<int64_t> bad_x(x.begin() + 3, x.end());
+  bad_x[2] = -1;
+  pepnet::Windower windower(n, 7);
+  ASSERT_TRUE(windower.push(part(t, 0, 3), part(x, 0, 3), part(y, 0, 3)).empty());
+  const auto refusal = [&](const auto& chunk_x) -> std::string {
+    try {
+      windower.push(bad_t, chunk_x, part(y, 3, count));
+    } catch (const std::invalid_argument& err) {
+      return err.what();
+    }
+    return "(accepted)";
+  };
+  const std::string t_rule =
+      "t: must hold integers in [-9007199254740991, 9007199254740991], got 9007199254740992 at index 17";
+  EXPECT_EQ(refusal(part(x, 3, count)), t_rule);
+  EXPECT_EQ(refusal(bad_x), t_rule) << "with x wrong too, t is named";
+  EXPECT_EQ(windower.pending(), 3u);
+  EXPECT_EQ(windower.next_seq(), 7u);
+  const auto windows = windower.push(part(t, 3, count), part(x, 3, count), part(y, 3, count));
+  ASSERT_EQ(windows.size(), 4u);
+  for (std::size_t w = 0; w < windows.size(); ++w) {
+    EXPECT_EQ(windows[w].seq, 7 + w);
+    EXPECT_EQ(windows[w].t, part(t, w * (n + 1), (w + 1) * (n + 1)));
+    EXPECT_EQ(windows[w].x, part(x, w * (n + 1), (w + 1) * (n + 1)));
+    EXPECT_EQ(windows[w].y, part(y, w * (n + 1), (w + 1) * (n + 1)));
+    EXPECT_FALSE(windows[w].has_polarity());
+  }
+  EXPECT_EQ(windower.pending(), 3u);
+}
+
 TEST(Sampling, RefusesASizeTheWindowCannotGive) {
   const std::vector<int64_t> t = {1, 2, 3};
   const std::vector<uint16_t> xy = {0, 1, 2};

@@ -8,8 +8,10 @@
 // reference rule, bit for bit.
 //
 // Speed: each event is copied once, from the caller's chunk straight into the window it belongs
-// to (a memmove when the caller's types are the wire's: int64 t, uint16 x/y, uint8 p); a window's
-// arrays are allocated once, at their final size. Nothing is allocated per event.
+// to (a memmove when the caller's types are the wire's: int64 t, uint16 x/y, uint8 p), and int64 t
+// is range-checked in the copy while it is in cache; a window's arrays are allocated once, at their
+// final size. Nothing is allocated per event, and the checks and the sampling have no branch per
+// event (they vectorise).
 #pragma once
 
 #include <algorithm>
@@ -87,16 +89,32 @@ std::string shown(V v) {
   }
 }
 
+// Integers: v is in [lo, hi] when neither v - lo nor hi - v is negative. In wrapping uint64
+// arithmetic (exact for every integer type since hi - lo < 2^63) that is the sign bit of
+// range_bits: adds, subtracts and ors, which vectorise even on baseline x86-64 (no 64-bit compare).
+template <class V>
+uint64_t range_bits(V v, int64_t lo, int64_t hi) {
+  const uint64_t u = static_cast<uint64_t>(v);
+  return (u - static_cast<uint64_t>(lo)) | (static_cast<uint64_t>(hi) - u);
+}
+
 template <class V>
 bool outside(V v, int64_t lo, int64_t hi) {
   if constexpr (std::is_floating_point_v<V>) {
     // !(a <= b) is also true for NaN
     return !(std::isfinite(v) && v == std::floor(v) && v >= static_cast<V>(lo) && v <= static_cast<V>(hi));
-  } else if constexpr (std::is_signed_v<V>) {
-    return (static_cast<long long>(v) < lo) | (static_cast<long long>(v) > hi);  // | : no branch
   } else {
-    return static_cast<unsigned long long>(v) > static_cast<unsigned long long>(hi);  // lo <= 0 here
+    return range_bits(v, lo, hi) >> 63;
   }
+}
+
+// Names the first value outside [lo, hi] of a column that has one.
+template <class V>
+[[noreturn]] void refuse_column(const char* name, const V* v, int64_t lo, int64_t hi) {
+  std::size_t i = 0;
+  while (!outside(v[i], lo, hi)) ++i;
+  throw std::invalid_argument(std::string(name) + ": must hold integers in [" + std::to_string(lo) + ", " +
+                              std::to_string(hi) + "], got " + shown(v[i]) + " at index " + std::to_string(i));
 }
 
 // Refuses a column with a value outside [lo, hi] (or not integral), naming the first one.
@@ -109,12 +127,14 @@ void check_column(const char* name, const V* v, std::size_t count, int64_t lo, i
   }
   // One pass without an early exit (the compiler vectorises it), a second only to name the value.
   bool bad = false;
-  for (std::size_t i = 0; i < count; ++i) bad |= outside(v[i], lo, hi);
-  if (!bad) return;
-  std::size_t i = 0;
-  while (!outside(v[i], lo, hi)) ++i;
-  throw std::invalid_argument(std::string(name) + ": must hold integers in [" + std::to_string(lo) + ", " +
-                              std::to_string(hi) + "], got " + shown(v[i]) + " at index " + std::to_string(i));
+  if constexpr (std::is_integral_v<V>) {
+    uint64_t bits = 0;
+    for (std::size_t i = 0; i < count; ++i) bits |= range_bits(v[i], lo, hi);
+    bad = bits >> 63;
+  } else {
+    for (std::size_t i = 0; i < count; ++i) bad |= outside(v[i], lo, hi);
+  }
+  if (bad) refuse_column(name, v, lo, hi);
 }
 
 // dst += src[0..count), converted; a memmove when the types are the same.
@@ -129,20 +149,31 @@ void append(std::vector<D>& dst, const S* src, std::size_t count) {
   }
 }
 
-// The input rules, column by column (t, x, y, p), then the lengths: the other SDKs' order.
+// The input rules but t's values: x, y, p, then the lengths. Where one is broken, t's values are
+// checked first, so that the message is the one of the other SDKs' order (t, x, y, p, lengths).
+template <class TC, class XC, class YC, class PC>
+void check_chunk_but_t(const TC& t, const XC& x, const YC& y, const PC& p, bool with_p) {
+  try {
+    check_column("x", std::data(x), std::size(x), 0, 0xFFFF);
+    check_column("y", std::data(y), std::size(y), 0, 0xFFFF);
+    if (with_p) check_column("p", std::data(p), std::size(p), 0, 0xFF);
+    const std::size_t m = std::size(t);
+    if (std::size(x) != m || std::size(y) != m || (with_p && std::size(p) != m)) {
+      std::string got =
+          "t " + std::to_string(m) + ", x " + std::to_string(std::size(x)) + ", y " + std::to_string(std::size(y));
+      if (with_p) got += ", p " + std::to_string(std::size(p));
+      throw std::invalid_argument("events: t, x, y (and p) need the same length, got " + got);
+    }
+  } catch (const std::invalid_argument&) {
+    check_column("t", std::data(t), std::size(t), -kMaxT, kMaxT);
+    throw;
+  }
+}
+
 template <class TC, class XC, class YC, class PC>
 void check_chunk(const TC& t, const XC& x, const YC& y, const PC& p, bool with_p) {
   check_column("t", std::data(t), std::size(t), -kMaxT, kMaxT);
-  check_column("x", std::data(x), std::size(x), 0, 0xFFFF);
-  check_column("y", std::data(y), std::size(y), 0, 0xFFFF);
-  if (with_p) check_column("p", std::data(p), std::size(p), 0, 0xFF);
-  const std::size_t m = std::size(t);
-  if (std::size(x) != m || std::size(y) != m || (with_p && std::size(p) != m)) {
-    std::string got =
-        "t " + std::to_string(m) + ", x " + std::to_string(std::size(x)) + ", y " + std::to_string(std::size(y));
-    if (with_p) got += ", p " + std::to_string(std::size(p));
-    throw std::invalid_argument("events: t, x, y (and p) need the same length, got " + got);
-  }
+  check_chunk_but_t(t, x, y, p, with_p);
 }
 
 struct NoPolarity {
@@ -155,7 +186,8 @@ struct NoPolarity {
 // Calls f(i, k) for i = 0..n-1 with k = floor(i * m / n): the events kept when a window of m >= n
 // events is sampled to n. No division per point: k advances by m / n, and by one more each time
 // the remainder carries; between carries the inner loop is a plain strided loop the compiler
-// unrolls (for the usual m = n + 1 there is no carry at all: k = i).
+// unrolls, and vectorises when the stride is one (n <= m < 2n; for the usual m = n + 1 there is no
+// carry at all: k = i).
 template <class F>
 void for_each_sample(std::size_t m, std::size_t n, F&& f) {
   const std::size_t step = m / n, rest = m % n;
@@ -163,7 +195,11 @@ void for_each_sample(std::size_t m, std::size_t n, F&& f) {
   while (i < n) {
     // points before the next carry: the smallest j with carry + j * rest >= n, at most n - i
     const std::size_t run = rest == 0 ? n - i : std::min(n - i, (n - carry + rest - 1) / rest);
-    for (std::size_t j = 0; j < run; ++j) f(i + j, k + j * step);
+    if (step == 1) {
+      for (std::size_t j = 0; j < run; ++j) f(i + j, k + j);
+    } else {
+      for (std::size_t j = 0; j < run; ++j) f(i + j, k + j * step);
+    }
     i += run;
     k += run * step;
     carry += run * rest;
@@ -191,18 +227,29 @@ inline std::vector<int64_t> sample_indices(std::size_t m, std::size_t n) {
 
 // The model's input for a window, float32 [n, 3] row-major, of (x px, y px, t us since the first
 // kept event), written to out[0 .. 3n): what the server does before the model, and what the Open
-// Inference Protocol route takes. t - t0 is converted from int64 to float once, as numpy does.
+// Inference Protocol route takes. t - t0 is rounded from the exact integer to float once, as numpy
+// does: through int32 when it fits (the same single rounding, and a conversion baseline x86-64
+// vectorises, which int64 to float is not), else from int64, in a second pass over the window only
+// when one of its events is 2^31 us (36 minutes) or more from the first.
 inline void relative_points(const Window& w, std::size_t n, float* out) {
   check_sample_size(w.size(), n);
   const int64_t* t = w.t.data();
   const uint16_t* x = w.x.data();
   const uint16_t* y = w.y.data();
   const int64_t t0 = t[0];  // index floor(0 * m / n) = 0
-  for_each_sample(w.size(), n, [&](std::size_t i, std::size_t k) {
+  // nonzero when some t - t0 is outside int32; a type no column has, so that its updates cannot
+  // alias the columns (for the vectoriser), and the columns captured by value for the same reason
+  uint32_t wide = 0;
+  for_each_sample(w.size(), n, [=, &wide](std::size_t i, std::size_t k) {
+    const int64_t dt = t[k] - t0;  // |t| <= kMaxT: no overflow
     out[3 * i] = static_cast<float>(x[k]);
     out[3 * i + 1] = static_cast<float>(y[k]);
-    out[3 * i + 2] = static_cast<float>(t[k] - t0);
+    out[3 * i + 2] = static_cast<float>(static_cast<int32_t>(dt));  // wraps if wide: redone below
+    wide |= static_cast<uint32_t>((static_cast<uint64_t>(dt) + (uint64_t{1} << 31)) >> 32);  // |dt| < 2^55
   });
+  if (wide) {
+    for_each_sample(w.size(), n, [&](std::size_t i, std::size_t k) { out[3 * i + 2] = static_cast<float>(t[k] - t0); });
+  }
 }
 
 inline std::vector<float> relative_points(const Window& w, std::size_t n) {
@@ -239,18 +286,28 @@ class Windower {
  private:
   template <class TC, class XC, class YC, class PC>
   std::vector<Window> push_columns(const TC& t, const XC& x, const YC& y, const PC& p, bool with_p) {
-    detail::check_chunk(t, x, y, p, with_p);
-    if (!with_p_) with_p_ = with_p;
-    if (*with_p_ != with_p) {
+    // t in the wire's int64 (the usual case) is checked in the windows it is copied to, while they
+    // are in cache, instead of in a pass of its own over the caller's chunk; other types before.
+    constexpr bool check_t_copied = std::is_same_v<detail::value_of<TC>, int64_t>;
+    if constexpr (!check_t_copied) detail::check_column("t", std::data(t), std::size(t), -kMaxT, kMaxT);
+    detail::check_chunk_but_t(t, x, y, p, with_p);
+    if (with_p_ && *with_p_ != with_p) {
       throw std::invalid_argument(std::string("p: this stream's first chunk came ") + (*with_p_ ? "with" : "without") +
                                   " polarities; every chunk must do the same");
     }
+    const std::optional<bool> had_p = with_p_;
+    const std::size_t held = current_.size(), count = std::size(t), size = n_ + 1;
+    with_p_ = with_p;
     std::vector<Window> done;
-    const std::size_t count = std::size(t), size = n_ + 1;
-    done.reserve((current_.size() + count) / size);
+    done.reserve((held + count) / size);
+    uint64_t t_bits = 0;  // detail::range_bits of every t copied, or-ed
     for (std::size_t at = 0; at < count;) {
       const std::size_t take = std::min(size - current_.size(), count - at);
       detail::append(current_.t, std::data(t) + at, take);
+      if constexpr (check_t_copied) {
+        const int64_t* copied = current_.t.data() + current_.t.size() - take;
+        for (std::size_t i = 0; i < take; ++i) t_bits |= detail::range_bits(copied[i], -kMaxT, kMaxT);
+      }
       detail::append(current_.x, std::data(x) + at, take);
       detail::append(current_.y, std::data(y) + at, take);
       if (with_p) detail::append(current_.p, std::data(p) + at, take);
@@ -260,6 +317,14 @@ class Windower {
         done.push_back(std::move(current_));
         start_window();
       }
+    }
+    if (t_bits >> 63) {  // a t out of range: back to the state before the push, then refuse it
+      if (!done.empty()) current_ = std::move(done.front());  // it starts with the tail held before
+      current_.t.resize(held), current_.x.resize(held), current_.y.resize(held);
+      if (with_p) current_.p.resize(held);
+      next_seq_ -= done.size();
+      with_p_ = had_p;
+      detail::refuse_column("t", std::data(t), -kMaxT, kMaxT);
     }
     return done;
   }
