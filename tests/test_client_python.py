@@ -4,6 +4,7 @@ the server's errors surfaced with field and rule)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -130,6 +131,18 @@ def test_a_window_held_over_many_chunks_and_chunks_of_many_windows():
     for w in windows:
         lo = w.seq * (n + 1)
         assert w.t.tolist() == ev["t"][lo : lo + n + 1].tolist()
+
+
+def test_pushed_windows_are_frozen_windows_like_those_window_makes():
+    """push builds its windows without Window's __init__ (for speed): they must be the same objects."""
+    ev = load_ijrr_slice("boxes_rotation")
+    got = Windower(4, first_seq=3).push(*(ev[k][:12] for k in "txyp"))[1]
+    want = Window.of(*(ev[k][5:10] for k in "txyp"), seq=4)
+    for f in dataclasses.fields(Window):
+        assert np.array_equal(getattr(got, f.name), getattr(want, f.name)), f.name
+    assert repr(got) == repr(want)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        got.seq = 5  # type: ignore[misc]
 
 
 def test_points_of_any_window_length_are_the_reference_rule():

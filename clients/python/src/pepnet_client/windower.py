@@ -70,10 +70,11 @@ class Window:
             raise ValueError(f"n: must be in [1, {m}] for a window of {m} events, got {n}")
         take = _sampling(m, n)
         out = np.empty((n, 3), dtype=np.float32)
-        out[:, 0] = self.x[take]
-        out[:, 1] = self.y[take]
+        columns = out.T  # one view for the three columns (numpy's cost per call is most of the work)
+        columns[0] = self.x[take]
+        columns[1] = self.y[take]
         t = self.t[take]
-        out[:, 2] = t - t[0]  # in int64, then one rounding to float32, as pepnet.events does
+        columns[2] = t - t[0]  # in int64, then one rounding to float32, as pepnet.events does
         return out
 
     def encode(self) -> pb.EventWindow:
@@ -144,7 +145,23 @@ class Windower:
         self.next_seq += count
         polarities = rows["p"] if "p" in rows else [None] * count
         columns = zip(rows["t"], rows["x"], rows["y"], polarities, strict=True)
-        return [Window(wt, wx, wy, wp, seq + i) for i, (wt, wx, wy, wp) in enumerate(columns)]
+        return [_window(wt, wx, wy, wp, seq + i) for i, (wt, wx, wy, wp) in enumerate(columns)]
+
+
+# The frozen dataclass's __init__ sets each field through object.__setattr__, half the cost of a
+# push's windows; the windower's own windows are set through the slots' setters instead.
+_SET_T, _SET_X, _SET_Y, _SET_P, _SET_SEQ = (vars(Window)[f].__set__ for f in ("t", "x", "y", "p", "seq"))
+
+
+def _window(t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray | None, seq: int) -> Window:
+    """Window(t, x, y, p, seq), for arrays push has made and checked."""
+    w = object.__new__(Window)
+    _SET_T(w, t)
+    _SET_X(w, x)
+    _SET_Y(w, y)
+    _SET_P(w, p)
+    _SET_SEQ(w, seq)
+    return w
 
 
 def sample_indices(m: int, n: int) -> npt.NDArray[np.int64]:
