@@ -15,7 +15,8 @@ sequence shifted in time to follow the last, tiled) is pushed in chunks of --chu
 - copy: a plain copy of each chunk's columns (numpy `.copy()`, Node `TypedArray.slice`): the speed
   of memory here.
 The C++ row comes from clients/cpp's `pepnet_window_bench` when a CMake build of it is found under
-build/ or clients/cpp/build/ (its own timing: wall clock, best of --repeats).
+build/ or clients/cpp/build/ (its own timing: the CPU time of its thread, best of --repeats; its wall
+clock is printed beside it).
 
 Python and Node times are CPU seconds of the measuring process (the machine is shared; the load
 average is printed), the median of --repeats runs, interleaved: each repeat runs every measurement
@@ -208,11 +209,15 @@ def cpp_rows(ev: Events, chunk: int, repeats: int, tmp: Path) -> dict[str, Row]:
     t = ev["t"][: len(ev["t"]) // SIZE * SIZE].reshape(-1, SIZE)
     want = float(np.cumsum((t[:, N - 1] - t[:, 0]).astype(np.float32).astype(np.float64))[-1])
     assert out["checksum"] == want, f"C++ SDK: checksum {out['checksum']}, {want} from pepnet.events"
-    meps = 1e6
+    cpu, meps = out["cpu"], 1e6
+    wall = (
+        f"wall clock: {out['push_and_sample_meps']:.1f} / {out['push_meps']:.1f}, copy {out['copy_meps']:.1f}"
+    )
     return {
         "C++ SDK": Row(
-            out["push_and_sample_meps"] * meps, out["push_meps"] * meps, encode_us=out["encode_us_per_window"]
-        )
+            cpu["push_and_sample_meps"] * meps, cpu["push_meps"] * meps, encode_us=cpu["encode_us_per_window"]
+        ),
+        "copy (C++ memcpy)": Row(cpu["copy_meps"] * meps, cpu["copy_meps"] * meps, note=wall),
     }
 
 
@@ -226,7 +231,7 @@ def report(rows: dict[str, Row], args: argparse.Namespace) -> None:
     )
     print(f"{'':32s} {'M events/s':>16s} {'M events/s':>11s} {'us/window':>10s} {'us/window':>10s}")
     tonic = rows["tonic SliceByEventCount + numpy"].sampled
-    copies = {"Python SDK": "copy (numpy)", "TypeScript SDK": "copy (Node)", "C++ SDK": "copy (numpy)"}
+    copies = {"Python SDK": "copy (numpy)", "TypeScript SDK": "copy (Node)", "C++ SDK": "copy (C++ memcpy)"}
 
     def cell(v: float | None, width: int, scale: float = 1.0) -> str:
         return f"{v / scale:{width}.1f}" if v is not None else " " * width
@@ -240,8 +245,8 @@ def report(rows: dict[str, Row], args: argparse.Namespace) -> None:
         copy = rows[copies[name]].sampled if name in copies else None
         if name in copies and tonic and copy:
             line += f" {r.sampled / tonic:8.2f}x {r.sampled / copy:7.2f}x"
-        print(line)
-    print("vs copy: to numpy's copy for Python and C++ (a memcpy), to Node's for TypeScript")
+        print(f"{line}  {r.note}".rstrip())
+    print("vs copy: to numpy's copy for Python, to Node's for TypeScript, to a memcpy in C++")
 
 
 def main() -> None:
