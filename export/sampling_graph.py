@@ -9,7 +9,9 @@ arithmetic per step): ArgMax, Add and Gather for the chosen point, one Sub,
 one Mul, a Split, two Add, a Squeeze, one Min. Distances are
 ((dx*dx + dy*dy) + dt*dt), the same bits as the PyTorch and NumPy code;
 ArgMax and TopK take the lowest index among equal values, as PyTorch's
-stable sort does, so every index matches exactly.
+stable sort does, so every index matches exactly; at the kth neighbour the
+graph makes that choice itself (nearest_in_index_order), as OpenVINO's TopK
+does not keep to it.
 
 The steps run in one Scan, UNROLL steps per iteration: a few hundred nodes in
 the file instead of thousands (session creation is fast in every runtime),
@@ -249,24 +251,20 @@ def ascending(g: GraphBuilder, values: str, k: int, axis: int = -1, sort: bool =
     return out[0], out[1]
 
 
-def nearest_in_index_order(g: GraphBuilder, distances: str, k: int, rows: int) -> str:
+def nearest_in_index_order(g: GraphBuilder, distances: str, k: int) -> str:
     """The k smallest of each row of distances [rows, B, M], as their indices in ascending order.
 
-    Ties at the kth distance T go to the lower indices (a stable sort's choice) in every runtime, also
-    in one whose TopK keeps another of the tied points (OpenVINO keeps the higher index): TopK gives
-    only T; the answer is every point closer than T and the first (k - their count) points at T, a mask
-    whose NonZero lists exactly k indices per row, in row-major (index) order.
+    Ties go to the lower index (a stable sort's choice), also in a runtime whose TopK keeps another of
+    two points tied at the kth distance (OpenVINO's choice among equal values depends on where they
+    lie): TopK gives the k + 1 nearest, and the one dropped is the farthest of them, the higher index
+    among the farthest if two are equally far. Exact in every runtime unless three or more points tie
+    at the kth distance (then a runtime that breaks the TopK rule may keep another of them).
     """
-    values, _ = ascending(g, distances, k, sort=False)
-    kth = g.op("ReduceMax", values, g.ints(-1), keepdims=1)  # [rows, B, 1]
-    closer = g.op("Less", distances, kth)
-    tied = g.op("Equal", distances, kth)
-    # places left for the tied points: the ties among the k values (>= 1)
-    free = g.op("ReduceSum", g.op("Cast", g.op("Equal", values, kth), to=TensorProto.FLOAT), g.ints(-1))
-    rank = g.op("CumSum", g.op("Cast", tied, to=TensorProto.FLOAT), g.const(-1, np.int64))  # 1, 2, ... at T
-    keep = g.op("Or", closer, g.op("And", tied, g.op("LessOrEqual", rank, free)))
-    flat = g.op("Gather", g.op("NonZero", keep), g.const(2, np.int64), axis=0)  # [rows * B * k], last axis
-    return g.op("Reshape", flat, g.ints(rows, -1, k))
+    values, index = ascending(g, distances, k + 1, sort=False)  # [rows, B, k + 1]
+    farthest = g.op("Equal", values, g.op("ReduceMax", values, g.ints(-1), keepdims=1))
+    last = g.op("ReduceMax", g.op("Where", farthest, index, g.const(-1, np.int64)), g.ints(-1), keepdims=1)
+    kept = g.op("Where", g.op("Equal", index, last), g.const(np.iinfo(np.int32).max, np.int64), index)
+    return ascending(g, kept, k)[0]
 
 
 def rows_in_time_order(g: GraphBuilder, nearest: str, sort: str, b: Batch, size: int, k: int) -> str:
@@ -314,7 +312,7 @@ def sampling_graph(g: GraphBuilder, events: str, config: PEPNetConfig) -> tuple[
         else:  # the columns of the previous stage's points: [S, B, S_prev], one Gather on [S, B * N]
             flat_rows = g.op("Reshape", own_rows, g.ints(size, -1))
             distances = g.op("Gather", flat_rows, g.op("Add", previous_set, b.offsets), axis=1)
-        nearest = nearest_in_index_order(g, distances, k, size)  # [S, B, K], rows in FPS order
+        nearest = nearest_in_index_order(g, distances, k)  # [S, B, K], rows in FPS order
         samples.append((centroids, rows_in_time_order(g, nearest, sort, b, size, k)))
         previous_set, previous_sort = members, sort
     return points, samples

@@ -44,9 +44,9 @@ STATS = LabelStats(mean=[0.5, -0.2, 1.1, 0.1, -0.3, 0.2], std=[0.3, 0.25, 0.4, 0
 ALLOWED_OPS = {
     "Add", "And", "ArgMax", "Cast", "Concat", "Constant", "ConstantOfShape", "Cos", "Div", "Equal", "Expand",
     "Floor", "Gather", "Gemm", "Greater", "GreaterOrEqual", "Identity", "LSTM", "Less", "LessOrEqual", "Log",
-    "MatMul", "Max", "Min", "Mod", "Mul", "Neg", "Range", "ReduceL2", "ReduceMean", "ReduceProd", "ReduceSum",
-    "Relu", "Reshape", "Scan", "Shape", "Sin", "Slice", "Softmax", "Split", "Sqrt", "Squeeze", "Sub", "TopK",
-    "Transpose", "Unsqueeze", "Where",
+    "MatMul", "Max", "Min", "Mod", "Mul", "Neg", "Range", "ReduceL2", "ReduceMax", "ReduceMean", "ReduceProd",
+    "ReduceSum", "Relu", "Reshape", "Scan", "Shape", "Sin", "Slice", "Softmax", "Split", "Sqrt", "Squeeze",
+    "Sub", "TopK", "Transpose", "Unsqueeze", "Where",
 }  # fmt: skip
 
 

@@ -22,9 +22,8 @@ import openvino
 import pytest
 import tract
 from runtimes.run_ort import install_oldest_onnxruntime, oldest_onnxruntime, run_in_onnxruntime
-from test_export import SENSOR, make_ckpt, real_events, session
+from test_export import make_ckpt, real_events, session
 
-from pepnet.events import normalise
 from pepnet.export import export_onnx
 
 ROOT = Path(__file__).parent.parent
@@ -51,45 +50,29 @@ def expected(model, real) -> list[np.ndarray]:
     return session(model).run(None, {"events": real})
 
 
-def assert_agrees(got: list[np.ndarray], want: list[np.ndarray], events: np.ndarray | None = None) -> None:
-    """Indices identical, outputs within 1e-4; with events, neighbours may differ where distances tie."""
-    assert len(got) == len(want) == 9  # 3 pose outputs, 6 index outputs
+def assert_agrees(got: list[np.ndarray], want: list[np.ndarray]) -> None:
+    """Indices identical, outputs within 1e-4."""
+    assert len(got) == len(want)
     for a, b in zip(got, want, strict=True):
         assert a.shape == b.shape
-        if b.dtype != np.int64:
+        if b.dtype == np.int64:
+            np.testing.assert_array_equal(a, b)  # the same farthest points and neighbours
+        else:
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)
-    for stage, (a, b) in enumerate(zip(got[3:], want[3:], strict=True)):
-        if events is None or stage % 2 == 0:
-            np.testing.assert_array_equal(a, b)  # the same farthest points (and neighbours)
-    if events is not None:
-        assert_ties_only(events, want[3::2], got[4::2], want[4::2])
 
 
-def assert_ties_only(events, centroids, got, want) -> None:
-    """Each stage's neighbour sets hold the same distances to their centroid: they differ only among
-    points at equal distance (OpenVINO's TopK does not keep the lower index of equal values, as ONNX says)."""
-    xyz = normalise(events, *SENSOR)
-    for c, g, w in zip(centroids, got, want, strict=True):
-        rows = np.arange(len(xyz))[:, None]
-        centre = xyz[rows, c][:, :, None]  # [B, S, 1, 3]
-
-        def dist(idx, centre=centre, xyz=xyz, rows=rows):
-            d = xyz[rows[:, :, None], idx] - centre
-            return np.sort((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2], axis=-1)
-
-        np.testing.assert_array_equal(dist(g), dist(w))
-        assert (g != w).mean() < 1e-3  # and that is rare on real windows
-        xyz = xyz[rows, c]
+def openvino_outputs(path: Path, events: np.ndarray) -> list[np.ndarray]:
+    # float32 as the file says: on CPUs with bfloat16 units OpenVINO's default is bfloat16 (5e-3 off)
+    compiled = openvino.Core().compile_model(str(path), "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
+    result = compiled.create_infer_request().infer({"events": events})
+    return [result[o] for o in compiled.outputs]
 
 
 def test_openvino_runs_the_file(model, real, expected):
-    # float32 as the file says: on CPUs with bfloat16 units OpenVINO's default is bfloat16 (5e-3 off)
-    compiled = openvino.Core().compile_model(str(model), "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
+    """Also the neighbours at distance ties: OpenVINO's TopK does not keep the lower index of equal
+    values, the graph chooses among them itself (sampling_graph.nearest_in_index_order)."""
     for batch in (40, 7, 1):  # a dynamic batch
-        request = compiled.create_infer_request()
-        result = request.infer({"events": real[:batch]})
-        got = [result[o] for o in compiled.outputs]
-        assert_agrees(got, [e[:batch] for e in expected], events=real[:batch])
+        assert_agrees(openvino_outputs(model, real[:batch]), [e[:batch] for e in expected])
 
 
 def test_tract_runs_the_file(model, real, expected):
