@@ -14,7 +14,9 @@ current one, interleaved in the same run (1 thread), and prints the ratio.
 Then, for the current export and the baseline: session creation and latency
 on 1 thread in every runtime of tests/test_export_runtimes.py that loads the
 file (onnxruntime, OpenVINO, tract with a fixed batch, onnxruntime-web in Node
-when tests/runtimes has its node_modules: `npm ci` there).
+when tests/runtimes has its node_modules: `npm ci` there), and onnxruntime-web's
+session creation split into the runtime's start and the file's share (a trivial
+model's session first in fresh Node processes, then the export's).
 
 Windows are the real IJRR slices of tests/fixtures/ijrr; weights are a fixed
 random initialisation (latency does not depend on the weights).
@@ -242,7 +244,44 @@ def bench_runtimes(
     console.print(table)
 
 
-PARTS = ("latency", "baseline", "runtimes", "precision")
+def trivial_model(path: Path) -> Path:
+    """One Add on the events: a session of it costs the runtime's start and next to nothing else."""
+    h = onnx.helper
+    x, y = (h.make_tensor_value_info(n, onnx.TensorProto.FLOAT, ["batch", 1024, 3]) for n in ("events", "y"))
+    graph = h.make_graph([h.make_node("Add", ["events", "events"], ["y"])], "add", [x], [y])
+    model = h.make_model(graph, opset_imports=[h.make_opsetid("", 18)])
+    model.ir_version = 8  # onnxruntime-web 1.31 reads IR versions up to 13
+    onnx.save(model, path)
+    return path
+
+
+def bench_web_load(variant: str, files: dict[str, Path], repeats: int, tmp: Path) -> None:
+    """onnxruntime-web's session creation split into the runtime's start (a trivial model's session,
+    first in a fresh Node process) and the file's share (the export's session right after it), medians of
+    fresh processes alternating between the files."""
+    if not (RUNTIMES / "node_modules").is_dir():
+        console.print("onnxruntime-web not installed (cd tests/runtimes && npm ci): no web load table")
+        return
+    trivial = trivial_model(tmp / "trivial.onnx")
+    runs: dict[str, list[tuple[float, float, float]]] = {name: [] for name in files}
+    for _ in range(repeats):
+        for name, path in files.items():
+            cmd = ["node", RUNTIMES / "load_web.mjs", trivial, path]
+            done = subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600)
+            start, own = json.loads(done.stdout)
+            runs[name].append((start["cpu_s"], own["cpu_s"], own["wall_s"]))
+    title = f"{variant}: onnxruntime-web session creation, {repeats} fresh Node processes (median)"
+    table = Table(title=title)
+    for col in ["export", "nodes", "runtime start CPU s", "file's share CPU s", "file's share wall s"]:
+        table.add_column(col, justify="right")
+    for name, path in files.items():
+        model = onnx.load(str(path))
+        nodes = sum(1 + sum(len(a.g.node) for a in n.attribute if a.HasField("g")) for n in model.graph.node)
+        table.add_row(name, str(nodes), *(f"{np.median(c):.2f}" for c in zip(*runs[name], strict=True)))
+    console.print(table)
+
+
+PARTS = ("latency", "baseline", "runtimes", "webload", "precision")
 
 
 def bench_variant(
@@ -265,9 +304,11 @@ def bench_variant(
         bench_latency(variant, fp32, model, windows, repeats, peaks)
     if baseline is not None and "baseline" in parts:
         bench_baseline(variant, fp32, baseline, windows, repeats * 5)
+    files = {"current": fp32, **({"baseline": baseline} if baseline else {})}
     if "runtimes" in parts:
-        files = {"current": fp32, **({"baseline": baseline} if baseline else {})}
         bench_runtimes(variant, files, windows, repeats, tmp)
+    if "webload" in parts:
+        bench_web_load(variant, files, repeats, tmp)
     if "precision" in parts:
         bench_precision(variant, fp32, windows, repeats, tmp)
 

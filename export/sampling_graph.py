@@ -37,7 +37,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from pepnet.model.config import PEPNetConfig
 
-UNROLL = 16  # FPS steps per Loop iteration (docs/EXPORT.md: measured against 1, 4, 8, 32 and no Loop)
+UNROLL = 4  # FPS steps per Scan iteration: as fast as 16 and 144 fewer nodes to load (docs/EXPORT.md)
 
 
 @dataclass
