@@ -24,6 +24,7 @@ import tract
 from runtimes.run_ort import install_oldest_onnxruntime, oldest_onnxruntime, run_in_onnxruntime
 from test_export import make_ckpt, real_events, session
 
+from pepnet import BUNDLED_MODEL
 from pepnet.export import export_onnx
 
 ROOT = Path(__file__).parent.parent
@@ -73,6 +74,11 @@ def test_openvino_runs_the_file(model, real, expected):
     values, the graph chooses among them itself (sampling_graph.nearest_in_index_order)."""
     for batch in (40, 7, 1):  # a dynamic batch
         assert_agrees(openvino_outputs(model, real[:batch]), [e[:batch] for e in expected])
+
+
+def test_openvino_runs_the_bundled_model(real):
+    """The trained weights: a neighbour taken at a tie moved the pose by 3.7e-4 with the previous graph."""
+    assert_agrees(openvino_outputs(BUNDLED_MODEL, real), session(BUNDLED_MODEL).run(None, {"events": real}))
 
 
 def test_tract_runs_the_file(model, real, expected):
