@@ -14,7 +14,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from pepnet.model.pepnet import LinearBN, PEPNet, Stage
-from pepnet.model.sampling import gather_points
 
 
 def folded_linear(linear: nn.Linear, bn: nn.BatchNorm1d) -> nn.Linear:
@@ -59,12 +58,20 @@ class PortableStage(nn.Module):
     The blocks run on 2-D [rows, channels] views (reshapes to constant shapes,
     -1 for the batch): every Linear is then one Gemm with its bias, which
     onnxruntime fuses with the ReLU after it, instead of a MatMul, an Add and a
-    ReLU, each a pass over the [B, S, K, D] tensor.
+    ReLU, each a pass over the [B, S, K, D] tensor. The gathers (gather_points'
+    rows of the flat view at idx + b * N) and the standard deviation use the
+    stage's constant sizes too, and one offset b * N serves all of a stage's
+    gathers: about 4 nodes a gather instead of 19 of shape arithmetic, which
+    onnxruntime-web pays for at session creation (docs/EXPORT.md).
     """
 
-    def __init__(self, stage: Stage):
+    def __init__(self, stage: Stage, points: int):
         super().__init__()
-        self.stage = stage
+        self.stage, self.points = stage, points  # points: N of the stage's input
+
+    def gather(self, rows: torch.Tensor, c: int, idx: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """rows [B, N, c], idx [B, *S] -> [B, *S, c], as gather_points (offsets [B, 1]: b * N)."""
+        return rows.reshape(-1, c)[idx + offsets.reshape(-1, *[1] * (idx.dim() - 1))]
 
     def forward(
         self,
@@ -76,10 +83,12 @@ class PortableStage(nn.Module):
         st = self.stage
         s, k, c = st.centroids, st.k, st.affine.alpha.numel()  # Python ints: constant shapes in the graph
         d = 2 * c if st.transfer is None else st.transfer.out_features
-        grouped, centre = gather_points(feats, neighbours), gather_points(feats, centre_idx)
-        b = grouped.shape[0]
+        rows = torch.arange(centre_idx.shape[0], device=centre_idx.device).unsqueeze(1) * self.points  # b * N
+        grouped, centre = self.gather(feats, c, neighbours, rows), self.gather(feats, c, centre_idx, rows)
         offsets = grouped - centre.unsqueeze(2)  # GeometricAffine.forward, up to its Concat
-        std = offsets.reshape(b, -1).std(dim=-1).reshape(b, 1, 1, 1)
+        flat = offsets.reshape(-1, s * k * c)
+        mean = flat.mean(dim=-1, keepdim=True)  # Tensor.std (unbiased) with a constant count
+        std = ((flat - mean).square().sum(dim=-1) / (s * k * c - 1)).sqrt().reshape(-1, 1, 1, 1)
         offsets = torch.addcmul(st.affine.beta, offsets, st.affine.alpha / (std + 1e-5)).reshape(-1, c)
         if st.transfer is not None:
             assert isinstance(st.transfer, nn.Linear)  # folded
@@ -87,12 +96,14 @@ class PortableStage(nn.Module):
             x = F.linear(offsets, w[:, :c], st.transfer.bias)
             if st.xyz:  # Stage.forward's xyz offsets, the last 3 input channels
                 assert xyz is not None
-                moved = gather_points(xyz, neighbours) - gather_points(xyz, centre_idx).unsqueeze(2)
+                moved = self.gather(xyz, 3, neighbours, rows) - self.gather(
+                    xyz, 3, centre_idx, rows
+                ).unsqueeze(2)
                 x = x + F.linear(moved.reshape(-1, 3), w[:, 2 * c :])
             x = x.reshape(-1, k, d) + F.linear(centre.reshape(-1, c), w[:, c : 2 * c]).unsqueeze(1)
             x = F.relu(x).reshape(-1, d)
         else:
-            repeated = gather_points(feats, centre_idx.unsqueeze(-1).expand(-1, -1, k)).reshape(-1, c)
+            repeated = self.gather(feats, c, centre_idx.unsqueeze(-1).expand(-1, -1, k), rows).reshape(-1, c)
             x = torch.cat([offsets, repeated], dim=-1)
         x = st.local(x)  # [B * S * K, D]
         x, _ = st.pool(x.reshape(-1, k, d))  # over the K neighbours: [B * S, D]
@@ -102,5 +113,6 @@ class PortableStage(nn.Module):
 def export_copy(model: PEPNet) -> PEPNet:
     """The copy that is exported: BatchNorm folded, stages in their portable form."""
     folded = fold_batchnorm(model)
-    folded.stages = nn.ModuleList(PortableStage(s) for s in folded.stages)  # type: ignore[arg-type]
+    inputs = (model.config.num_points, *model.config.centroids[:-1])  # each stage's N
+    folded.stages = nn.ModuleList(PortableStage(s, n) for s, n in zip(folded.stages, inputs, strict=True))  # type: ignore[arg-type]
     return folded
