@@ -20,8 +20,10 @@ done
 # full PEPNet on shapes_6dof (what the CPU budget allowed): 6 epochs, then resumed onto a 14-epoch cosine
 $PEPNET benchmark protocol data/bench11 --model pepnet --only shapes_6dof --epochs 6 --threads "$THREADS" --out runs/protocol
 $PEPNET benchmark protocol data/bench11 --model pepnet --only shapes_6dof --epochs 14 --threads "$THREADS" --out runs/protocol
-# full PEPNet on poster_6dof, 20 epochs
-$PEPNET benchmark protocol data/bench11 --model pepnet --only poster_6dof --epochs 20 --threads "$THREADS" --out runs/protocol
+# full PEPNet on poster_6dof and poster_rotation, 20 epochs
+for s in poster_6dof poster_rotation; do
+    $PEPNET benchmark protocol data/bench11 --model pepnet --only "$s" --epochs 20 --threads "$THREADS" --out runs/protocol
+done
 # the novel split (the last 30% in time) on three sequences
 for s in shapes_6dof poster_6dof poster_rotation; do
     $PEPNET benchmark protocol data/bench11 --split novel --model baseline --model baseline-tiny --model pepnet-tiny \
@@ -33,8 +35,18 @@ for s in shapes_6dof poster_6dof; do
     $A --model pepnet-tiny --only "$s" --epochs 20 --arch pool=max --out runs/ablation-maxpool
     $A --model pepnet-tiny --only "$s" --epochs 20 --arch temporal=none --out runs/ablation-no-lstm
 done
-$A --model baseline --model baseline-tiny --model pepnet-tiny --only shapes_6dof --epochs 20 --windows stream \
-    --out runs/ablation-stream
+for s in shapes_6dof poster_6dof poster_rotation; do
+    $A --model baseline --model baseline-tiny --model pepnet-tiny --only "$s" --epochs 20 --windows stream \
+        --out runs/ablation-stream
+done
+T="--model pepnet-tiny --only shapes_6dof --epochs 20"
+$A $T --arch k=16 --out runs/ablation-k16
+$A $T --arch 'centroids=[256,128,64]' --out runs/ablation-centroids-half
+$A $T --sampling random --out runs/ablation-random-draw
+$A $T --arch t_scale=0.5 --out runs/ablation-t-half
+$A $T --arch t_scale=2 --out runs/ablation-t-double
+$A $T --arch stage_xyz=true --out runs/ablation-stage-xyz
+$A $T --jitter 0.002 --out runs/ablation-jitter
 $A --model baseline --model pepnet-tiny --only shapes_6dof --epochs 60 --out runs/ablation-epochs60
 $A --model baseline --model pepnet-tiny --only shapes_6dof --epochs 20 --init-seed 1 --out runs/spread-seed1
 # ablation: the squared loss of the authors' code, both kinds of network, shapes_6dof
@@ -45,5 +57,6 @@ $PEPNET benchmark protocol data/bench11 --model _ --out runs/protocol --report-o
 $PEPNET benchmark protocol data/bench11 --model _ --out runs/protocol --split novel --report-only \
     --plots docs/results/curves/novel
 $PEPNET benchmark protocol data/bench11 --model _ --out runs/ablation-mse --report-only
-# the bundled model: the best point network of its scene
-$PEPNET benchmark bundle runs/protocol/random/pepnet-tiny/shapes_6dof/best.pt --assets pepnet/assets
+$PEPNET benchmark protocol data/bench11 --model _ --out runs/ablation-stream --report-only
+# the bundled model: the best point network of its scene (PEPNet-tiny on the consecutive windows)
+$PEPNET benchmark bundle runs/ablation-stream/random/pepnet-tiny/shapes_6dof/best.pt --assets pepnet/assets
