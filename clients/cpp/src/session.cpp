@@ -281,6 +281,9 @@ class StreamSession::Core {
       grpc::ChannelArguments args;
       args.SetInt(GRPC_ARG_INITIAL_RECONNECT_BACKOFF_MS, 100);
       args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 1000);
+      // Its own subchannels: from the process-wide pool a fresh channel would inherit the last
+      // one's connection and its reconnect backoff, and a call could wait on that backoff.
+      args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
       auto creds = conn_.credentials ? conn_.credentials : grpc::InsecureChannelCredentials();
       channel_ = grpc::CreateCustomChannel(target, creds, args);
     }

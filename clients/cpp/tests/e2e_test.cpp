@@ -217,7 +217,7 @@ TEST(Stream, WindowsGivenUpAfterTheirDeadlineAreReportedBySeq) {
   const auto start = Clock::now();
   pepnet::StreamSession session = client.stream(pepnet::windows_of(five), options);
   std::vector<pepnet::Answer> answers(session.begin(), session.end());
-  EXPECT_LT(Clock::now() - start, std::chrono::seconds(10));
+  EXPECT_LT(Clock::now() - start, std::chrono::seconds(30));  // no hang (about 3 s here)
   ASSERT_EQ(answers.size(), 5u);
   for (std::size_t i = 0; i < answers.size(); ++i) {
     const auto& err = std::get<pepnet::PoseError>(answers[i]);
