@@ -166,7 +166,8 @@ class PEPNet(nn.Module):
 
     def sample(self, points: torch.Tensor) -> Samples:
         """points [B, N, 3] -> per stage (centroids [B, S], neighbours [B, S, K]), in time order."""
-        return sample_stages(weigh_time(points, self.config.t_scale), self.config.centroids, self.config.k)
+        c = self.config
+        return sample_stages(points, c.centroids, c.k, c.t_scale)
 
     def forward_sampled(self, points: torch.Tensor, samples: Samples) -> tuple[torch.Tensor, torch.Tensor]:
         """The network on given sampling indices (from sample): pose [B, 6] and attention [B, S3]."""

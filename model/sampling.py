@@ -105,14 +105,16 @@ def weigh_time(points: torch.Tensor, t_scale: float) -> torch.Tensor:
 Samples = list[tuple[torch.Tensor, torch.Tensor]]  # per stage: centroids [B, S], neighbours [B, S, K]
 
 
-def sample_stages(points: torch.Tensor, centroids: tuple[int, ...], k: int) -> Samples:
-    """points [B, N, 3] -> per stage (centroids [B, S], neighbours [B, S, K]), all indices ascending.
+def sample_stages(points: torch.Tensor, centroids: tuple[int, ...], k: int, t_scale: float = 1.0) -> Samples:
+    """points [B, N, 3] -> per stage (centroids [B, S], neighbours [B, S, K]), all indices ascending;
+    distances on (x, y, t_scale * t) (weigh_time).
 
     Each stage's indices point into the previous stage's points (stage 1: the N
     input points). They depend on the coordinates only, never on the weights,
     so a window sampled deterministically can compute them once and keep them
     (model/data/samples.py).
     """
+    points = weigh_time(points, t_scale)
     samples = []
     xyz = points
     for centre_idx in nested_centroids(points, centroids):  # one FPS for all stages

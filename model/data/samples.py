@@ -19,7 +19,7 @@ from pepnet.events import window_points
 from pepnet.model.config import PEPNetConfig
 from pepnet.model.data import cache
 from pepnet.model.data.types import Sequence
-from pepnet.model.sampling import Samples, sample_stages, weigh_time
+from pepnet.model.sampling import Samples, sample_stages
 
 WindowSamples = list[npt.NDArray[np.int16]]  # [centroids_1, neighbours_1, centroids_2, ...], each [W, ...]
 
@@ -49,9 +49,7 @@ def window_samples(
                     for a, b in bounds[first : first + batch_size]
                 ]
             )
-            stages = sample_stages(
-                weigh_time(torch.from_numpy(points), config.t_scale), config.centroids, config.k
-            )
+            stages = sample_stages(torch.from_numpy(points), config.centroids, config.k, config.t_scale)
             parts.append([i.numpy().astype(np.int16) for pair in stages for i in pair])
     arrays = [np.concatenate(column) for column in zip(*parts, strict=True)] if parts else []
     if path is not None and key is not None:
