@@ -165,6 +165,7 @@ class Batch:
     """Shape facts of the batch, computed once from a [B, N] plane."""
 
     n: int
+    size: str  # [] int64: B
     windows: str  # [B, 1] int64: b
     offsets: str  # [B, 1] int64: b * N
 
@@ -172,7 +173,7 @@ class Batch:
 def batch_facts(g: GraphBuilder, stacked: str, n: int) -> Batch:
     batch = g.op("Squeeze", g.op("Shape", stacked, start=1, end=2), g.ints(0))  # []
     windows = g.op("Unsqueeze", g.op("Range", g.const(0, np.int64), batch, g.const(1, np.int64)), g.ints(1))
-    return Batch(n, windows, g.op("Mul", windows, g.const(n, np.int64)))
+    return Batch(n, batch, windows, g.op("Mul", windows, g.const(n, np.int64)))
 
 
 def farthest_point_rows(g: GraphBuilder, stacked: str, steps: int, b: Batch) -> tuple[str, str]:
@@ -267,6 +268,51 @@ def nearest_in_index_order(g: GraphBuilder, distances: str, k: int) -> str:
     return ascending(g, kept, k)[0]
 
 
+WIDTH, NEAR = 32, 5  # nearest(): the bound comes from the NEAR blocks of WIDTH columns nearest in time
+
+
+def outwards(blocks: int) -> np.ndarray:
+    """Block offsets from a row's own block, nearest in time first: 0, 1, -1, 2, -2, ... modulo blocks."""
+    steps = [0]
+    for i in range(1, blocks):
+        steps += [v for v in (i % blocks, -i % blocks) if v not in steps]
+    return np.array(steps[:blocks])
+
+
+def nearest(g: GraphBuilder, distances: str, centres: str, k: int, b: Batch, s: int, m: int) -> str:
+    """nearest_in_index_order's answer, faster: distances [S, B, M] -> [S, B, k].
+
+    TopK keeps a heap of the k best so far and pays for every value that enters it, and a row in time
+    order falls towards its own point (column centres[b, s] of row s; centres [B, S]), so most values
+    enter. So the row is first clamped: the kth smallest distance among the few blocks of columns
+    nearest in time to the point is a bound at or above the row's kth, and every value above it is
+    replaced by one number just above it. Values at or below the row's kth are unchanged and every
+    other value stays above it, so the same points are chosen, ties included (the choice depends
+    only on which values are below, at or above the kth), and TopK now pays for a few dozen values.
+    """
+    width = next((w for w in range(WIDTH, 0, -1) if m % w == 0 and k <= NEAR * w <= m // 2), None)
+    if width is None:  # a row too short (or of too few divisors) for a bound to save anything
+        return nearest_in_index_order(g, distances, k)
+    blocks = m // width
+    own = g.op("Unsqueeze", g.op("Transpose", centres, perm=[1, 0]), g.ints(-1))  # [S, B, 1]
+    own = g.op("Div", own, g.const(width, np.int64))  # the point's own block
+    first = g.op(
+        "Add",
+        g.op("Mul", g.const(np.arange(s).reshape(s, 1, 1) * blocks, np.int64), b.size),
+        g.op("Unsqueeze", g.op("Mul", b.windows, g.const(blocks, np.int64)), g.ints(0)),
+    )  # [S, B, 1]: (s * B + b) * blocks, the row's first block in the flat [S * B * blocks, width] view
+    steps = g.const(outwards(blocks)[:NEAR], np.int64)
+    where = g.op(
+        "Add", g.op("Mod", g.op("Add", own, steps), g.const(blocks, np.int64)), first
+    )  # [S, B, NEAR]
+    near = g.op("Gather", g.op("Reshape", distances, g.ints(-1, width)), where, axis=0)  # [S, B, NEAR, width]
+    values, _ = ascending(g, g.op("Reshape", near, g.ints(s, -1, NEAR * width)), k, sort=False)
+    bound = g.op("ReduceMax", values, g.ints(-1), keepdims=1)  # [S, B, 1], at or above the row's kth
+    # strictly above the bound: bound * (1 + 2^-22) rounds up by an ulp at least, and 1e-30 lifts a 0
+    above = g.op("Add", g.op("Mul", bound, g.const(1 + 2.0**-22, np.float32)), g.const(1e-30, np.float32))
+    return nearest_in_index_order(g, g.op("Min", distances, above), k)
+
+
 def rows_in_time_order(g: GraphBuilder, nearest: str, sort: str, b: Batch, size: int, k: int) -> str:
     """nearest [S, B, K] in FPS order, sort [B, S] (position -> FPS rank) -> [B, S, K] in time order.
 
@@ -312,7 +358,8 @@ def sampling_graph(g: GraphBuilder, events: str, config: PEPNetConfig) -> tuple[
         else:  # the columns of the previous stage's points: [S, B, S_prev], one Gather on [S, B * N]
             flat_rows = g.op("Reshape", own_rows, g.ints(size, -1))
             distances = g.op("Gather", flat_rows, g.op("Add", previous_set, b.offsets), axis=1)
-        nearest = nearest_in_index_order(g, distances, k)  # [S, B, K], rows in FPS order
-        samples.append((centroids, rows_in_time_order(g, nearest, sort, b, size, k)))
+        own = order if stage == 0 else prefix  # [B, S]: each row's own column
+        near = nearest(g, distances, own, k, b, size, n if stage == 0 else counts[stage - 1])  # [S, B, K]
+        samples.append((centroids, rows_in_time_order(g, near, sort, b, size, k)))
         previous_set, previous_sort = members, sort
     return points, samples
