@@ -49,11 +49,11 @@ class PortableStage(nn.Module):
     """Stage.forward (GeometricAffine, transfer, blocks, pool) in fewer, more portable operators.
 
     PyTorch's graph concatenates the standardised neighbours with the centroid
-    expanded over K and multiplies the result by the transfer weights; tract
-    cannot simplify a MatMul over a Concat of an Expand. Here the transfer is
-    two products, W_o offsets + W_c centre, the second once per centroid and
-    broadcast over K (K times fewer multiplications for that half); without a
-    transfer, the centroid rows are gathered K times, as the Expand did.
+    expanded over K; tract cannot simplify a MatMul over a Concat of an Expand,
+    so here the centroid rows are gathered K times instead, and the transfer
+    is one Gemm over the concatenation with its ReLU fused. (Two products,
+    W_o offsets + W_c centre broadcast over K, do fewer multiplications but
+    cost two more passes over the [B * S * K, D] tensor; docs/EXPORT.md.)
 
     The blocks run on 2-D [rows, channels] views (reshapes to constant shapes,
     -1 for the batch): every Linear is then one Gemm with its bias, which
@@ -90,21 +90,14 @@ class PortableStage(nn.Module):
         mean = flat.mean(dim=-1, keepdim=True)  # Tensor.std (unbiased) with a constant count
         std = ((flat - mean).square().sum(dim=-1) / (s * k * c - 1)).sqrt().reshape(-1, 1, 1, 1)
         offsets = torch.addcmul(st.affine.beta, offsets, st.affine.alpha / (std + 1e-5)).reshape(-1, c)
+        repeated = self.gather(feats, c, centre_idx.unsqueeze(-1).expand(-1, -1, k), rows).reshape(-1, c)
+        x = torch.cat([offsets, repeated], dim=-1)  # [B * S * K, 2C]: GeometricAffine's output
+        if st.xyz:  # Stage.forward's xyz offsets, the last 3 input channels
+            assert xyz is not None
+            moved = self.gather(xyz, 3, neighbours, rows) - self.gather(xyz, 3, centre_idx, rows).unsqueeze(2)
+            x = torch.cat([x, moved.reshape(-1, 3)], dim=-1)
         if st.transfer is not None:
-            assert isinstance(st.transfer, nn.Linear)  # folded
-            w = st.transfer.weight
-            x = F.linear(offsets, w[:, :c], st.transfer.bias)
-            if st.xyz:  # Stage.forward's xyz offsets, the last 3 input channels
-                assert xyz is not None
-                moved = self.gather(xyz, 3, neighbours, rows) - self.gather(
-                    xyz, 3, centre_idx, rows
-                ).unsqueeze(2)
-                x = x + F.linear(moved.reshape(-1, 3), w[:, 2 * c :])
-            x = x.reshape(-1, k, d) + F.linear(centre.reshape(-1, c), w[:, c : 2 * c]).unsqueeze(1)
-            x = F.relu(x).reshape(-1, d)
-        else:
-            repeated = self.gather(feats, c, centre_idx.unsqueeze(-1).expand(-1, -1, k), rows).reshape(-1, c)
-            x = torch.cat([offsets, repeated], dim=-1)
+            x = F.relu(st.transfer(x))  # one Gemm with its ReLU
         x = st.local(x)  # [B * S * K, D]
         x, _ = st.pool(x.reshape(-1, k, d))  # over the K neighbours: [B * S, D]
         return st.glob(x).reshape(-1, s, d)
