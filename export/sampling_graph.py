@@ -294,18 +294,11 @@ def nearest(g: GraphBuilder, distances: str, centres: str, k: int, b: Batch, s: 
     if width is None:  # a row too short (or of too few divisors) for a bound to save anything
         return nearest_in_index_order(g, distances, k)
     blocks = m // width
-    own = g.op("Unsqueeze", g.op("Transpose", centres, perm=[1, 0]), g.ints(-1))  # [S, B, 1]
-    own = g.op("Div", own, g.const(width, np.int64))  # the point's own block
-    first = g.op(
-        "Add",
-        g.op("Mul", g.const(np.arange(s).reshape(s, 1, 1) * blocks, np.int64), b.size),
-        g.op("Unsqueeze", g.op("Mul", b.windows, g.const(blocks, np.int64)), g.ints(0)),
-    )  # [S, B, 1]: (s * B + b) * blocks, the row's first block in the flat [S * B * blocks, width] view
-    steps = g.const(outwards(blocks)[:NEAR], np.int64)
-    where = g.op(
-        "Add", g.op("Mod", g.op("Add", own, steps), g.const(blocks, np.int64)), first
-    )  # [S, B, NEAR]
-    near = g.op("Gather", g.op("Reshape", distances, g.ints(-1, width)), where, axis=0)  # [S, B, NEAR, width]
+    own = g.op("Div", g.op("Transpose", centres, perm=[1, 0]), g.const(width, np.int64))  # [S, B]: own block
+    steps = g.const(outwards(blocks)[:NEAR].reshape(NEAR, 1), np.int64)
+    where = g.op("Mod", g.op("Add", g.op("Unsqueeze", own, g.ints(2, 3)), steps), g.const(blocks, np.int64))
+    split = g.op("Reshape", distances, g.ints(s, -1, blocks, width))
+    near = g.op("GatherND", split, where, batch_dims=2)  # [S, B, NEAR, width]
     values, _ = ascending(g, g.op("Reshape", near, g.ints(s, -1, NEAR * width)), k, sort=False)
     bound = g.op("ReduceMax", values, g.ints(-1), keepdims=1)  # [S, B, 1], at or above the row's kth
     # strictly above the bound: bound * (1 + 2^-22) rounds up by an ulp at least, and 1e-30 lifts a 0

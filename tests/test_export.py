@@ -42,11 +42,11 @@ STATS = LabelStats(mean=[0.5, -0.2, 1.1, 0.1, -0.3, 0.2], std=[0.3, 0.25, 0.4, 0
 # Every operator the exported graph may use (all in the default ONNX domain). No GatherElements: onnx's
 # ReferenceEvaluator takes at most 64 entries along its axis, OpenVINO wants indices shaped like the data.
 ALLOWED_OPS = {
-    "Add", "And", "ArgMax", "Cast", "Concat", "Constant", "ConstantOfShape", "Cos", "Div", "Equal", "Expand",
-    "Floor", "Gather", "Gemm", "Greater", "GreaterOrEqual", "Identity", "LSTM", "Less", "LessOrEqual", "Log",
-    "MatMul", "Max", "Min", "Mod", "Mul", "Neg", "Range", "ReduceL2", "ReduceMax", "ReduceMean", "ReduceProd",
-    "ReduceSum", "Relu", "Reshape", "Scan", "Shape", "Sin", "Slice", "Softmax", "Split", "Sqrt", "Squeeze",
-    "Sub", "TopK", "Transpose", "Unsqueeze", "Where",
+    "Add", "And", "ArgMax", "Cast", "Concat", "Constant", "ConstantOfShape", "Cos", "Div", "Equal",
+    "Expand", "Floor", "Gather", "GatherND", "Gemm", "Greater", "GreaterOrEqual", "Identity", "LSTM",
+    "Less", "LessOrEqual", "Log", "MatMul", "Max", "Min", "Mod", "Mul", "Neg", "Range", "ReduceL2",
+    "ReduceMax", "ReduceMean", "ReduceProd", "ReduceSum", "Relu", "Reshape", "Scan", "Shape", "Sin",
+    "Slice", "Softmax", "Split", "Sqrt", "Squeeze", "Sub", "TopK", "Transpose", "Unsqueeze", "Where",
 }  # fmt: skip
 
 
