@@ -165,7 +165,6 @@ class Batch:
     """Shape facts of the batch, computed once from a [B, N] plane."""
 
     n: int
-    size: str  # [] int64: B
     windows: str  # [B, 1] int64: b
     offsets: str  # [B, 1] int64: b * N
 
@@ -173,7 +172,7 @@ class Batch:
 def batch_facts(g: GraphBuilder, stacked: str, n: int) -> Batch:
     batch = g.op("Squeeze", g.op("Shape", stacked, start=1, end=2), g.ints(0))  # []
     windows = g.op("Unsqueeze", g.op("Range", g.const(0, np.int64), batch, g.const(1, np.int64)), g.ints(1))
-    return Batch(n, batch, windows, g.op("Mul", windows, g.const(n, np.int64)))
+    return Batch(n, windows, g.op("Mul", windows, g.const(n, np.int64)))
 
 
 def farthest_point_rows(g: GraphBuilder, stacked: str, steps: int, b: Batch) -> tuple[str, str]:
@@ -279,7 +278,7 @@ def outwards(blocks: int) -> np.ndarray:
     return np.array(steps[:blocks])
 
 
-def nearest(g: GraphBuilder, distances: str, centres: str, k: int, b: Batch, s: int, m: int) -> str:
+def nearest(g: GraphBuilder, distances: str, centres: str, k: int, s: int, m: int) -> str:
     """nearest_in_index_order's answer, faster: distances [S, B, M] -> [S, B, k].
 
     TopK keeps a heap of the k best so far and pays for every value that enters it, and a row in time
@@ -352,7 +351,7 @@ def sampling_graph(g: GraphBuilder, events: str, config: PEPNetConfig) -> tuple[
             flat_rows = g.op("Reshape", own_rows, g.ints(size, -1))
             distances = g.op("Gather", flat_rows, g.op("Add", previous_set, b.offsets), axis=1)
         own = order if stage == 0 else prefix  # [B, S]: each row's own column
-        near = nearest(g, distances, own, k, b, size, n if stage == 0 else counts[stage - 1])  # [S, B, K]
+        near = nearest(g, distances, own, k, size, n if stage == 0 else counts[stage - 1])  # [S, B, K]
         samples.append((centroids, rows_in_time_order(g, near, sort, b, size, k)))
         previous_set, previous_sort = members, sort
     return points, samples
