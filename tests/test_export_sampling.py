@@ -9,6 +9,7 @@ import torch
 from onnx import TensorProto, helper
 from support import random_windows, real_windows, with_duplicates
 
+from pepnet.export.onnx_export import OPSET
 from pepnet.export.sampling_graph import GraphBuilder, nearest, nearest_in_index_order
 from pepnet.model.config import get_config
 from pepnet.model.sampling import farthest_point_order, farthest_point_sample, gather_points, nested_centroids
@@ -60,7 +61,7 @@ def knn_session(k: int, s: int, m: int, clamped: bool) -> ort.InferenceSession:
         initializer=g.initializers,
     )
     return ort.InferenceSession(
-        helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]).SerializeToString()
+        helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)]).SerializeToString()
     )
 
 

@@ -20,6 +20,7 @@ from onnx import TensorProto, helper
 from server_support import real_windows, serve_process, tiny_model, window_message
 
 from pepnet.export.metadata import ModelMetadata, read_metadata
+from pepnet.export.onnx_export import OPSET
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 from pepnet.server.proto_gen import pose_service_pb2_grpc as pb_grpc
 
@@ -94,7 +95,8 @@ def _incompatible(path):
     x = helper.make_tensor_value_info("points", TensorProto.FLOAT, ["B", 7])
     y = helper.make_tensor_value_info("translation", TensorProto.FLOAT, ["B", 7])
     model = helper.make_model(
-        helper.make_graph([helper.make_node("Identity", ["points"], ["translation"])], "g", [x], [y])
+        helper.make_graph([helper.make_node("Identity", ["points"], ["translation"])], "g", [x], [y]),
+        opset_imports=[helper.make_opsetid("", OPSET)],  # not onnx's newest: onnxruntime may not load it yet
     )
     props = read_metadata(tiny_model()).to_props()
     model.metadata_props.extend(onnx.StringStringEntryProto(key=k, value=v) for k, v in props.items())
@@ -108,7 +110,12 @@ def _bad_model(kind, folder):
     if kind == "corrupt":
         path.write_bytes(np.random.default_rng(0).bytes(4096))
     elif kind == "no metadata":
-        onnx.save(helper.make_model(helper.make_graph([], "g", [], [])), path)
+        onnx.save(
+            helper.make_model(
+                helper.make_graph([], "g", [], []), opset_imports=[helper.make_opsetid("", OPSET)]
+            ),
+            path,
+        )
     elif kind == "incompatible":
         _incompatible(path)
     return path
