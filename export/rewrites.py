@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pepnet.model.pepnet import LinearBN, PEPNet, Stage
+from pepnet.model.pepnet import AttentionPool, LinearBN, PEPNet, Stage
 
 
 def folded_linear(linear: nn.Linear, bn: nn.BatchNorm1d) -> nn.Linear:
@@ -53,7 +53,12 @@ class PortableStage(nn.Module):
     so here the centroid rows are gathered K times instead, and the transfer
     is one Gemm over the concatenation with its ReLU fused. (Two products,
     W_o offsets + W_c centre broadcast over K, do fewer multiplications but
-    cost two more passes over the [B * S * K, D] tensor; docs/EXPORT.md.)
+    cost two more passes over the [B * S * K, D] tensor; docs/EXPORT.md.) The
+    offsets are the neighbours less those gathered rows, a difference of two
+    tensors of one shape: onnxruntime is slow at broadcasting over small inner
+    axes (the [B, S, 1, 3] centre, the [B, 1, 1, C] scale), which cost the
+    first stage 0.8 ms per window. Where a transfer follows, GeometricAffine's
+    alpha and beta are folded into its weights; otherwise they are one addcmul.
 
     The blocks run on 2-D [rows, channels] views (reshapes to constant shapes,
     -1 for the batch): every Linear is then one Gemm with its bias, which
@@ -68,6 +73,18 @@ class PortableStage(nn.Module):
     def __init__(self, stage: Stage, points: int):
         super().__init__()
         self.stage, self.points = stage, points  # points: N of the stage's input
+        self.transfer = None
+        if stage.transfer is not None:  # GeometricAffine's alpha and beta folded into its first C columns
+            assert isinstance(stage.transfer, nn.Linear)  # folded
+            c, (alpha, beta) = stage.affine.alpha.numel(), (stage.affine.alpha, stage.affine.beta)
+            with torch.no_grad():
+                w, b = stage.transfer.weight.double().clone(), stage.transfer.bias.double()
+                b = b + w[:, :c] @ beta.double()
+                w[:, :c] *= alpha.double()
+            self.transfer = nn.Linear(w.shape[1], w.shape[0])
+            with torch.no_grad():
+                self.transfer.weight.copy_(w)
+                self.transfer.bias.copy_(b)
 
     def gather(self, rows: torch.Tensor, c: int, idx: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """rows [B, N, c], idx [B, *S] -> [B, *S, c], as gather_points (offsets [B, 1]: b * N)."""
@@ -84,20 +101,23 @@ class PortableStage(nn.Module):
         s, k, c = st.centroids, st.k, st.affine.alpha.numel()  # Python ints: constant shapes in the graph
         d = 2 * c if st.transfer is None else st.transfer.out_features
         rows = torch.arange(centre_idx.shape[0], device=centre_idx.device).unsqueeze(1) * self.points  # b * N
-        grouped, centre = self.gather(feats, c, neighbours, rows), self.gather(feats, c, centre_idx, rows)
-        offsets = grouped - centre.unsqueeze(2)  # GeometricAffine.forward, up to its Concat
-        flat = offsets.reshape(-1, s * k * c)
+        grouped = self.gather(feats, c, neighbours, rows).reshape(-1, s * k * c)
+        repeated = self.gather(feats, c, centre_idx.unsqueeze(-1).expand(-1, -1, k), rows).reshape(
+            -1, s * k * c
+        )
+        flat = grouped - repeated  # GeometricAffine's offsets, [B, S * K * C]: no broadcast over small axes
         mean = flat.mean(dim=-1, keepdim=True)  # Tensor.std (unbiased) with a constant count
-        std = ((flat - mean).square().sum(dim=-1) / (s * k * c - 1)).sqrt().reshape(-1, 1, 1, 1)
-        offsets = torch.addcmul(st.affine.beta, offsets, st.affine.alpha / (std + 1e-5)).reshape(-1, c)
-        repeated = self.gather(feats, c, centre_idx.unsqueeze(-1).expand(-1, -1, k), rows).reshape(-1, c)
-        x = torch.cat([offsets, repeated], dim=-1)  # [B * S * K, 2C]: GeometricAffine's output
+        std = ((flat - mean).square().sum(dim=-1, keepdim=True) / (s * k * c - 1)).sqrt()
+        scaled = (flat / (std + 1e-5)).reshape(-1, c)  # by one number per window
+        if self.transfer is None:
+            scaled = torch.addcmul(st.affine.beta, scaled, st.affine.alpha)
+        x = torch.cat([scaled, repeated.reshape(-1, c)], dim=-1)  # [B * S * K, 2C]: GeometricAffine's output
         if st.xyz:  # Stage.forward's xyz offsets, the last 3 input channels
             assert xyz is not None
             moved = self.gather(xyz, 3, neighbours, rows) - self.gather(xyz, 3, centre_idx, rows).unsqueeze(2)
             x = torch.cat([x, moved.reshape(-1, 3)], dim=-1)
-        if st.transfer is not None:
-            x = F.relu(st.transfer(x))  # one Gemm with its ReLU
+        if self.transfer is not None:
+            x = F.relu(self.transfer(x))  # one Gemm with its ReLU
         x = st.local(x)  # [B * S * K, D]
         x, _ = st.pool(x.reshape(-1, k, d))  # over the K neighbours: [B * S, D]
         return st.glob(x).reshape(-1, s, d)
@@ -106,6 +126,12 @@ class PortableStage(nn.Module):
 def export_copy(model: PEPNet) -> PEPNet:
     """The copy that is exported: BatchNorm folded, stages in their portable form."""
     folded = fold_batchnorm(model)
+    for pool in folded.modules():
+        if isinstance(pool, AttentionPool):  # a softmax does not change when its scores shift together
+            score = nn.Linear(pool.score.in_features, 1, bias=False)
+            with torch.no_grad():
+                score.weight.copy_(pool.score.weight)
+            pool.score = score
     inputs = (model.config.num_points, *model.config.centroids[:-1])  # each stage's N
     folded.stages = nn.ModuleList(PortableStage(s, n) for s, n in zip(folded.stages, inputs, strict=True))  # type: ignore[arg-type]
     return folded
