@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pepnet.model.pepnet import AttentionPool, LinearBN, PEPNet, Stage
+from pepnet.model.pepnet import AttentionPool, GeometricAffine, LinearBN, PEPNet, Stage
 
 
 def folded_linear(linear: nn.Linear, bn: nn.BatchNorm1d) -> nn.Linear:
@@ -24,6 +24,19 @@ def folded_linear(linear: nn.Linear, bn: nn.BatchNorm1d) -> nn.Linear:
     with torch.no_grad():
         out.weight.copy_(linear.weight.double() * scale[:, None])
         out.bias.copy_((linear.bias.double() - bn.running_mean.double()) * scale + bn.bias.double())
+    return out
+
+
+def affine_folded(transfer: nn.Module, affine: GeometricAffine) -> nn.Linear:
+    """One Linear equal to transfer (folded) after the affine's alpha * u + beta on its first C inputs."""
+    assert isinstance(transfer, nn.Linear)  # BatchNorm folded already
+    c = affine.alpha.numel()
+    weight, bias = transfer.weight.double().clone(), transfer.bias.double()
+    out = nn.Linear(transfer.in_features, transfer.out_features)
+    with torch.no_grad():
+        out.bias.copy_(bias + weight[:, :c] @ affine.beta.double())
+        weight[:, :c] *= affine.alpha.double()
+        out.weight.copy_(weight)
     return out
 
 
@@ -73,18 +86,7 @@ class PortableStage(nn.Module):
     def __init__(self, stage: Stage, points: int):
         super().__init__()
         self.stage, self.points = stage, points  # points: N of the stage's input
-        self.transfer = None
-        if stage.transfer is not None:  # GeometricAffine's alpha and beta folded into its first C columns
-            assert isinstance(stage.transfer, nn.Linear)  # folded
-            c, (alpha, beta) = stage.affine.alpha.numel(), (stage.affine.alpha, stage.affine.beta)
-            with torch.no_grad():
-                w, b = stage.transfer.weight.double().clone(), stage.transfer.bias.double()
-                b = b + w[:, :c] @ beta.double()
-                w[:, :c] *= alpha.double()
-            self.transfer = nn.Linear(w.shape[1], w.shape[0])
-            with torch.no_grad():
-                self.transfer.weight.copy_(w)
-                self.transfer.bias.copy_(b)
+        self.transfer = None if stage.transfer is None else affine_folded(stage.transfer, stage.affine)
 
     def gather(self, rows: torch.Tensor, c: int, idx: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """rows [B, N, c], idx [B, *S] -> [B, *S, c], as gather_points (offsets [B, 1]: b * N)."""
@@ -124,7 +126,7 @@ class PortableStage(nn.Module):
 
 
 def export_copy(model: PEPNet) -> PEPNet:
-    """The copy that is exported: BatchNorm folded, stages in their portable form."""
+    """The copy that is exported: BatchNorm folded, attention scores without their bias, portable stages."""
     folded = fold_batchnorm(model)
     for pool in folded.modules():
         if isinstance(pool, AttentionPool):  # a softmax does not change when its scores shift together
