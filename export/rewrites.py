@@ -128,7 +128,7 @@ class PortableStage(nn.Module):
 def export_copy(model: PEPNet) -> PEPNet:
     """The copy that is exported: BatchNorm folded, attention scores without their bias, portable stages."""
     folded = fold_batchnorm(model)
-    for pool in folded.modules():
+    for pool in list(folded.modules()):
         if isinstance(pool, AttentionPool):  # a softmax does not change when its scores shift together
             score = nn.Linear(pool.score.in_features, 1, bias=False)
             with torch.no_grad():

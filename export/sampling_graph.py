@@ -267,15 +267,8 @@ def nearest_in_index_order(g: GraphBuilder, distances: str, k: int) -> str:
     return ascending(g, kept, k)[0]
 
 
-WIDTH, NEAR = 32, 5  # nearest(): the bound comes from the NEAR blocks of WIDTH columns nearest in time
-
-
-def outwards(blocks: int) -> np.ndarray:
-    """Block offsets from a row's own block, nearest in time first: 0, 1, -1, 2, -2, ... modulo blocks."""
-    steps = [0]
-    for i in range(1, blocks):
-        steps += [v for v in (i % blocks, -i % blocks) if v not in steps]
-    return np.array(steps[:blocks])
+WIDTH = 32  # nearest(): columns per block
+NEAR = np.array([0, 1, -1, 2, -2])  # the blocks the bound comes from, offsets from the row's own block
 
 
 def nearest(g: GraphBuilder, distances: str, centres: str, k: int, s: int, m: int) -> str:
@@ -289,16 +282,16 @@ def nearest(g: GraphBuilder, distances: str, centres: str, k: int, s: int, m: in
     other value stays above it, so the same points are chosen, ties included (the choice depends
     only on which values are below, at or above the kth), and TopK now pays for a few dozen values.
     """
-    width = next((w for w in range(WIDTH, 0, -1) if m % w == 0 and k <= NEAR * w <= m // 2), None)
+    width = next((w for w in range(WIDTH, 0, -1) if m % w == 0 and k <= len(NEAR) * w <= m // 2), None)
     if width is None:  # a row too short (or of too few divisors) for a bound to save anything
         return nearest_in_index_order(g, distances, k)
     blocks = m // width
     own = g.op("Div", g.op("Transpose", centres, perm=[1, 0]), g.const(width, np.int64))  # [S, B]: own block
-    steps = g.const(outwards(blocks)[:NEAR].reshape(NEAR, 1), np.int64)
+    steps = g.const((NEAR % blocks).reshape(-1, 1), np.int64)  # at least 2 x 5 blocks: all distinct
     where = g.op("Mod", g.op("Add", g.op("Unsqueeze", own, g.ints(2, 3)), steps), g.const(blocks, np.int64))
     split = g.op("Reshape", distances, g.ints(s, -1, blocks, width))
-    near = g.op("GatherND", split, where, batch_dims=2)  # [S, B, NEAR, width]
-    values, _ = ascending(g, g.op("Reshape", near, g.ints(s, -1, NEAR * width)), k, sort=False)
+    near = g.op("GatherND", split, where, batch_dims=2)  # [S, B, 5, width]
+    values, _ = ascending(g, g.op("Reshape", near, g.ints(s, -1, len(NEAR) * width)), k, sort=False)
     bound = g.op("ReduceMax", values, g.ints(-1), keepdims=1)  # [S, B, 1], at or above the row's kth
     # strictly above the bound: bound * (1 + 2^-22) rounds up by an ulp at least, and 1e-30 lifts a 0
     above = g.op("Add", g.op("Mul", bound, g.const(1 + 2.0**-22, np.float32)), g.const(1e-30, np.float32))
