@@ -194,8 +194,9 @@ def test_the_memory_budget_refuses_what_does_not_fit():
 
 
 def test_clients_that_hang_up_cost_no_compute():
-    # a long batching delay: the windows are still queued when their clients hang up
-    s = ServerThread(max_queue_delay_us=500_000, max_batch=64)
+    # a long batching delay: the windows are still queued when their clients hang up (2 s: on a loaded
+    # machine uvicorn took over 0.5 s to report one hang-up, and that window's batch ran)
+    s = ServerThread(max_queue_delay_us=2_000_000, max_batch=64)
     try:
         body = json.dumps(window_json(real_windows()[0])).encode()
         request = (
@@ -205,7 +206,7 @@ def test_clients_that_hang_up_cost_no_compute():
         for _ in range(10):
             with connect(s.server.http_port) as sock:
                 sock.sendall(request)
-        time.sleep(1.5)
+        time.sleep(3.0)
         text = httpx.get(f"{s.url}/metrics").text
         assert metric(text, "pepnet_batch_size_count") == 0  # no batch ran
         assert metric(text, "pepnet_errors_total", door="rest", route="/v1/poses", reason="cancelled") == 10
