@@ -1,7 +1,7 @@
 """The simulated benchmark the bundled model is trained and scored on (docs/RESULTS.md).
 
 No real sequence with ground truth can be downloaded here, so the benchmark
-is simulated (SPEC section 4): both scenes ("shapes", "poster") under all
+is simulated (docs/DESIGN.md, the simulator): both scenes ("shapes", "poster") under all
 three IJRR motion kinds (rotation, translation, 6dof), each sequence from a
 fixed seed, written in the IJRR layout by `pepnet simulate`'s simulator.
 `pepnet benchmark build DIR` makes it; the same command always gives the

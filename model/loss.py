@@ -1,4 +1,4 @@
-"""The pose loss of the paper (SPEC section 1): alpha * ||p_hat - p||_2 + beta * ||r_hat - r||_2.
+"""The pose loss of the paper (docs/DESIGN.md, the network): alpha * ||p_hat - p||_2 + beta * ||r_hat - r||_2.
 
 Both terms act on standardised targets (training-set mean and std), so that
 metres and radians weigh alike; alpha = beta = 0.5 was best in the paper's

@@ -1,4 +1,4 @@
-"""The benchmark's error measures (SPEC section 3), on plain numpy arrays.
+"""The benchmark's error measures (docs/DESIGN.md, error measures), on plain numpy arrays.
 
 Per test window: translation error = Euclidean distance in metres; rotation
 error = geodesic angle between the two unit quaternions,
@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
-EULER_CONVENTION = "xyz"  # the regression target's convention (SPEC section 1)
+EULER_CONVENTION = "xyz"  # the regression target's convention (docs/DESIGN.md, the network)
 
 Array = npt.NDArray[np.float64]
 

@@ -2,7 +2,7 @@
 
 Ren et al., "A Simple and Effective Point-based Network for Event Camera
 6-DOFs Pose Relocalization", CVPR 2024. Points stay in time order throughout;
-see SPEC section 1 for every choice made here.
+see docs/DESIGN.md, the network, for every choice made here.
 
 Input: [B, N, 3] normalised (x, y, t) in time order (pepnet.events).
 Output: [B, 6] standardised (translation xyz, Euler xyz).

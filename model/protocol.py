@@ -1,4 +1,4 @@
-"""The paper's benchmark protocol on the simulated sequences (SPEC section 2, docs/RESULTS.md).
+"""The paper's benchmark protocol on the simulated sequences (docs/DESIGN.md; results in docs/RESULTS.md).
 
 - windows: one per ground-truth pose (200 Hz), the last N + 1 events at or before it;
 - one scene-specific network per sequence for every model compared, trained by

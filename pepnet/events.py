@@ -5,7 +5,7 @@ pipeline, the server (which must not need torch, hence numpy only), the
 benchmarks and the tests. The SDKs in other languages reproduce it and are
 held to it by shared test vectors.
 
-Rules (SPEC section 2):
+Rules (docs/DESIGN.md, sampling and windows):
 - the stream is cut into consecutive, non-overlapping windows; a window closes
   at the first event that makes it hold more than N events, so every window
   holds N + 1 events and is labelled with the pose at its last event;

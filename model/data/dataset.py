@@ -1,6 +1,6 @@
 """The torch Dataset of windows: normalised points and the 6 regression targets.
 
-Training samples randomly (SPEC section 2, the authors' augmentation): N of the
+Training samples randomly (docs/DESIGN.md, sampling: the authors' augmentation): N of the
 window's N + 1 events drawn without replacement and re-sorted by time. Inference
 samples with the deterministic rule of `pepnet.events.window_points`, the one
 the server and the SDKs use. Random draws are seeded per (seed, epoch, window),

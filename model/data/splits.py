@@ -1,4 +1,4 @@
-"""Train/test splits over windows (SPEC section 2), as sorted int64 index arrays.
+"""Train/test splits over windows (docs/DESIGN.md, splits), as sorted int64 index arrays.
 
 - random: a seeded 70/30 draw over all windows;
 - novel: the first 70% of the sequence in time for training, the last 30% for testing;

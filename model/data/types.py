@@ -1,6 +1,6 @@
 """The in-memory form of a recorded (or simulated) sequence, whatever file it came from.
 
-Conventions (SPEC section 4): timestamps int64 microseconds, x column and y row
+Conventions (docs/DESIGN.md, data): timestamps int64 microseconds, x column and y row
 uint16, polarity uint8 0/1 (1 = brighter); poses camera-to-world, positions in
 metres, Hamilton quaternions scalar last (x, y, z, w).
 """
@@ -61,7 +61,7 @@ class Trajectory:
     def interpolate(
         self, t: npt.ArrayLike
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
-        """Pose at times t (us): positions linearly, rotations by slerp (SPEC section 2).
+        """Pose at times t (us): positions linearly, rotations by slerp (docs/DESIGN.md, windows and labels).
 
         Returns (position [T, 3], quaternion [T, 4] xyzw, inside [T]); times outside
         the trajectory get the nearest end pose and inside = False.

@@ -1,4 +1,4 @@
-"""Windows of a sequence and their pose labels (SPEC section 2).
+"""Windows of a sequence and their pose labels (docs/DESIGN.md, windows and labels).
 
 Two ways to cut a recorded sequence, both into windows of N + 1 events:
 - "stream": `pepnet.events.cut_windows`, consecutive and non-overlapping, the

@@ -1,4 +1,4 @@
-"""ESIM-style event simulator (SPEC section 4): planar textured scenes, 6-DOF trajectories, IJRR output.
+"""ESIM-style event simulator (docs/DESIGN.md): planar textured scenes, 6-DOF trajectories, IJRR output.
 
 - `camera`: DAVIS 240C geometry (calib.txt's numbers), pixel rays, projection;
 - `scenes`: the procedural "shapes" and "poster" textures;
