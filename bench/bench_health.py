@@ -9,8 +9,8 @@ process, process, thread, ...), `--clients` clients post JSON bodies of about
 `--body-mib` MiB (real IJRR events, `max_events` per window) as fast as the
 loaded server answers, while one more client asks REST readiness and gRPC
 health, one after the other, every `--every-ms`. Prints the health latency
-(median, p99, max) per mode, and the ratio. Target (issue 10): health within
-50 ms while saturated. Client and servers share this machine's cores.
+(median, p99, max) per mode, and the ratio. Target: health within 50 ms while
+saturated. Client and servers share this machine's cores.
 
     python bench/bench_health.py [--seconds 5] [--rounds 3] [--clients 4] [--body-mib 6] [--write-docs]
 """
