@@ -77,7 +77,7 @@ def test_openvino_runs_the_file(model, real, expected):
 
 
 def test_openvino_runs_the_bundled_model(real):
-    """The trained weights: a neighbour taken at a tie moved the pose by 3.7e-4 with the previous graph."""
+    """The trained weights: taking another neighbour at a distance tie moves their pose by about 4e-4."""
     assert_agrees(openvino_outputs(BUNDLED_MODEL, real), session(BUNDLED_MODEL).run(None, {"events": real}))
 
 
