@@ -12,5 +12,7 @@ export { StreamSession, retryable } from "./session";
 export type { Answer, Backoff, Policy, StreamOptions, StreamStats } from "./session";
 export { LocalPoseModel, pepnetMetadata } from "./local";
 export type { LocalOptions } from "./local";
+export { FILTER_DEFAULTS, PoseFilter, eulerXyz } from "./filter";
+export type { PoseFilterOptions, Quat, Vec3 } from "./filter";
 export { micros, readEvents, tumLine } from "./files";
 export type { EventChunk } from "./files";
