@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv install lint mypy-tree typecheck test run bench proto clean clients-setup clients-test clients-python clients-cpp demo
+.PHONY: venv install system-deps lint mypy-tree typecheck test run bench proto clean clients-setup clients-test clients-python clients-cpp demo
 
 venv: $(BIN)/python
 $(BIN)/python:
@@ -13,9 +13,14 @@ $(BIN)/python:
 
 # Reinstall when the package definition changes.
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet -e ".[train,serve,dev]"
+	$(BIN)/pip install --quiet -e ".[train,serve,dev,conformance]"
 	touch $(STAMP)
 install: $(STAMP)
+
+# The Debian packages the tests need (the C++ SDK's, the image test's): apt-get installs what is
+# missing, as root; a clear message otherwise. .ci/run calls the same script.
+system-deps:
+	bash scripts/system-deps.sh
 
 lint: install
 	$(BIN)/ruff check .
@@ -31,7 +36,7 @@ typecheck: install mypy-tree
 	MYPYPATH=$(MYPY_TREE):$(CURDIR)/clients/python/src $(BIN)/mypy -p pepnet
 	$(BIN)/mypy clients/python/src
 
-test: lint typecheck clients-setup clients-cpp
+test: system-deps lint typecheck clients-setup clients-cpp
 	$(BIN)/pytest
 
 run: install
@@ -70,15 +75,15 @@ demo: install clients-python
 
 # The C++ SDK (clients/cpp, docs/CLIENTS.md): configure build/cpp once, build, and run ctest (the vectors,
 # the checks, the reader, find_package from an install). pytest's tests/test_client_cpp.py then runs
-# its tests against real servers. Needs Debian's gRPC, protobuf, GoogleTest and nlohmann-json (.ci/run).
+# its tests against real servers. Needs Debian's gRPC, protobuf, GoogleTest and nlohmann-json (system-deps).
 CPP_BUILD := build/cpp
-$(CPP_BUILD)/build.ninja:
+$(CPP_BUILD)/build.ninja: | system-deps
 	cmake -S clients/cpp -B $(CPP_BUILD) -G Ninja -DCMAKE_BUILD_TYPE=Release
 clients-cpp: $(CPP_BUILD)/build.ninja
 	cmake --build $(CPP_BUILD)
 	ctest --test-dir $(CPP_BUILD) --output-on-failure
 
-clients-test: install clients-setup clients-cpp
+clients-test: install system-deps clients-setup clients-cpp
 	cd $(TS) && npm test
 	$(BIN)/pytest tests/test_client_vectors.py tests/test_client_python.py tests/test_client_typescript.py \
 		tests/test_client_cpp.py
