@@ -168,6 +168,19 @@ class PoseFilter:
         return self._x.copy(), out_q.copy()
 
 
+def euler_xyz(q: npt.ArrayLike) -> Vector:
+    """Extrinsic 'xyz' Euler angles (radians, scipy's as_euler('xyz')) of a unit quaternion: a
+    filtered pose's `euler`, the convention of the model's own (which may be unwrapped past pi)."""
+    x, y, z, w = _unit(q)
+    return np.array(
+        [
+            math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
+            math.asin(min(1.0, max(-1.0, 2.0 * (w * y - x * z)))),
+            math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
+        ]
+    )
+
+
 def smooth(
     t_us: npt.ArrayLike, translation: npt.ArrayLike, quaternion: npt.ArrayLike, **params: float
 ) -> tuple[Vector, Vector]:

@@ -28,6 +28,7 @@ from pepnet.server.engine import Engine, State, wait_all
 from pepnet.server.grpc_calls import Malformed, lenient, refuse_malformed, start, unary
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 from pepnet.server.proto_gen import pose_service_pb2_grpc as pb_grpc
+from pepnet.server.smoothing import stream_filter
 from pepnet.server.validation import require_model
 
 log = logging.getLogger("pepnet.server")
@@ -82,6 +83,12 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
             )
             call.finish(err.grpc_status.name)
             await context.abort(err.grpc_status, err.message, err.trailers())
+        try:  # the poses smoothed over time, when the metadata asks (pepnet.server.smoothing)
+            smooth = stream_filter(context.invocation_metadata())
+        except ServeError as exc:
+            err = call.fail(exc)
+            call.finish(err.grpc_status.name)
+            await context.abort(err.grpc_status, err.message, err.trailers())
         self.streams += 1
         stream = _Stream(self.engine, call, request_iterator, context)
         m.open_streams.inc()
@@ -89,7 +96,7 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
         status = "OK"
         try:
             async for response in stream.responses():
-                yield response
+                yield smooth(response)
             if stream.drained:
                 status = "UNAVAILABLE"
                 context.set_code(grpc.StatusCode.UNAVAILABLE)

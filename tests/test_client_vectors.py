@@ -23,7 +23,13 @@ def _generator():
 
 def test_committed_vectors_match_the_reference(tmp_path):
     fresh = _generator().generate(tmp_path)
-    assert sorted(p.name for p in fresh) == ["reader.json", "refusals.json", "sampling.json", "windows.json"]
+    assert sorted(p.name for p in fresh) == [
+        "filter.json",
+        "reader.json",
+        "refusals.json",
+        "sampling.json",
+        "windows.json",
+    ]
     for path in fresh:
         assert path.read_bytes() == (VECTORS / path.name).read_bytes(), (
             f"clients/vectors/{path.name} is stale: run `python clients/vectors/generate.py` and commit it"
@@ -56,3 +62,25 @@ def test_vectors_cover_the_edge_cases():
     assert {"fraction", "beyond-2^53", "lengths", "p-then-none", "none-then-p"} <= refusals
     times = json.loads((VECTORS / "reader.json").read_text())["cases"]
     assert sum(int(float(c["text"]) * 1e6) != c["us"] for c in times) > 10  # the float shortcut fails here
+
+
+def test_filter_vectors_cover_the_edge_cases():
+    filters = json.loads((VECTORS / "filter.json").read_text())
+    cases = {c["name"]: c for c in filters["cases"]}
+    steps = np.diff(cases["times"]["t_us"])
+    assert {0, 1_000_000, 1_000_001} <= set(steps.tolist()) and steps.min() < 0  # equal, gap, past it, back
+    scaled, path = (np.asarray(cases[k]["quaternion"]) for k in ("signs-and-norms", "moving"))
+    norms = np.linalg.norm(scaled, axis=1)
+    assert norms.min() < 0.9 and norms.max() > 1.1
+    assert set(np.sign(np.sum(scaled * path, axis=1)).tolist()) == {-1.0, 1.0}
+    params = cases["params"]["params"]
+    assert params == {"min_cutoff": 1.0, "beta": 0.0, "d_cutoff": 0.5, "reset_gap_us": 2000}
+    assert min(cases["late"]["t_us"]) >= 2**52
+    for c in cases.values():  # the filter moved every case's poses
+        moved = [np.abs(np.subtract(c[f"out_{k}"], c[k])).max() for k in ("translation", "quaternion")]
+        assert max(moved) > 1e-3, c["name"]
+    assert {r["error"] for r in filters["refusals"]} == {
+        "translation: must hold 3 numbers",
+        "quaternion: must hold 4 numbers (x, y, z, w)",
+        "quaternion: must be finite with a nonzero norm",
+    }

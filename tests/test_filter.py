@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pepnet.filter import BETA, MIN_CUTOFF_HZ, RESET_GAP_US, PoseFilter, smooth
+from pepnet.filter import BETA, MIN_CUTOFF_HZ, RESET_GAP_US, PoseFilter, euler_xyz, smooth
 
 DT_US = 1500  # the spacing of the model's windows in a stream
 
@@ -154,6 +154,17 @@ def test_reset_forgets_the_stream():
     f.reset()
     x, _ = f.update(2 * DT_US, [1.0, 0.0, 0.0], [0, 0, 0, 1.0])
     np.testing.assert_array_equal(x, [1.0, 0.0, 0.0])
+
+
+def test_euler_angles_are_scipys_extrinsic_xyz():
+    from scipy.spatial.transform import Rotation
+
+    rotations = Rotation.random(500, random_state=2)
+    near_lock = Rotation.from_euler("xyz", [[0.3, math.pi / 2 - 1e-6, -1.0], [2.0, -math.pi / 2 + 1e-6, 0.5]])
+    for r in [*rotations, *near_lock]:
+        q = r.as_quat()
+        np.testing.assert_allclose(euler_xyz(q), r.as_euler("xyz"), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(euler_xyz(-3.0 * q), euler_xyz(q), rtol=0, atol=1e-9)  # asin near 1
 
 
 _Q = [0, 0, 0, 1]

@@ -5,7 +5,9 @@ wire; these vectors hold what `pepnet.events` (`cut_windows`, `sample_indices`,
 `relative_points`) and `pepnet.server.wire.encode_window` make of real IJRR
 events and of edge cases. An SDK pushes each stream into its windower in
 chunks of every size listed and must get exactly these windows, indices,
-points and bytes. tests/test_client_vectors.py regenerates them into a
+points and bytes. filter.json holds what `pepnet.filter.PoseFilter` makes of
+pose streams (every SDK's PoseFilter must give the same poses to 1e-12) and
+the poses it refuses. tests/test_client_vectors.py regenerates them into a
 temporary folder and fails when the committed ones differ.
 
     python clients/vectors/generate.py [OUT_DIR]
@@ -14,12 +16,14 @@ temporary folder and fails when the committed ones differ.
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pepnet import filter as pose_filter
 from pepnet.events import cut_windows, relative_points, sample_indices
 from pepnet.model.data.ijrr import read_events
 from pepnet.server.wire import encode_window
@@ -273,6 +277,76 @@ def reader() -> list[dict[str, Any]]:
     return [{"text": text, "us": _micros(Path("events.txt"), 0, text)} for text in texts]
 
 
+def filter_case(name: str, about: str, t_us: Any, xs: Any, qs: Any, **params: float) -> dict[str, Any]:
+    f = pose_filter.PoseFilter(**params)  # type: ignore[arg-type]
+    out = [f.update(int(t), x, q) for t, x, q in zip(t_us, xs, qs, strict=True)]
+    return {
+        "name": name,
+        "about": about,
+        "params": {k: getattr(f, k) for k in ("min_cutoff", "beta", "d_cutoff", "reset_gap_us")},
+        "t_us": [int(t) for t in t_us],
+        "translation": np.asarray(xs).tolist(),
+        "quaternion": np.asarray(qs).tolist(),
+        "out_translation": [x.tolist() for x, _ in out],
+        "out_quaternion": [q.tolist() for _, q in out],
+        "out_euler": [pose_filter.euler_xyz(q).tolist() for _, q in out],
+    }
+
+
+def filters() -> dict[str, Any]:
+    """Pose streams through the reference filter (its defaults unless the case's `params` differ),
+    and the poses every SDK's filter refuses (`error`: the field and rule, the message up to ", got")."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(7)
+    noise = lambda n: Rotation.from_rotvec(rng.normal(0.0, 0.0116, (n, 3)))  # noqa: E731
+    t = np.arange(300) * 1500  # the model's windows in a stream, 1.5 ms apart
+    s = t * 1e-6
+    still_x = np.array([0.1, -0.4, 1.2]) + rng.normal(0.0, 0.009, (200, 3))
+    still_q = (noise(200) * Rotation.from_quat([0.1, 0.7, -0.2, 0.68])).as_quat()
+    path_x = np.stack([np.sin(2 * s), 0.5 * s, np.cos(s)], axis=1) + rng.normal(0.0, 0.009, (300, 3))
+    path_q = (noise(300) * Rotation.from_rotvec(np.outer(s, [0.3, 1.5, -0.6]))).as_quat()
+    scaled_q = path_q * rng.choice([-3.0, -0.5, 1.0, 2.0], size=(300, 1))
+    # Irregular times: equal, backwards (a new stream), exactly the reset gap (still smoothed), past it.
+    steps = [0, 1500, 0, 1500, 700, -3000, 1500, 1500, 1_000_000, 1500, 1_000_001, 1500, 1, 3000, 2250]
+    odd = (10_000 + np.cumsum(steps), rng.normal(0.0, 0.05, (15, 3)), Rotation.random(15, rng).as_quat())
+    origin = np.zeros((12, 3))
+    turns = Rotation.from_rotvec(np.outer(np.arange(12) * math.radians(170), [0.0, 0.0, 1.0])).as_quat()
+    cases = [
+        filter_case("still", "a still camera, the model's noise (9 mm, 0.67 deg)", t[:200], still_x, still_q),
+        filter_case("moving", "a curved path, about 2 m/s and 1.6 rad/s, the same noise", t, path_x, path_q),
+        filter_case("signs-and-norms", "the path, quaternions times -3, -0.5, 1 or 2", t, path_x, scaled_q),
+        filter_case("times", "equal times, time going back, a gap of reset_gap_us and one past it", *odd),
+        filter_case(
+            "params",
+            "the irregular times with min_cutoff 1, beta 0, d_cutoff 0.5 and a 2 ms reset gap",
+            *odd,
+            min_cutoff=1.0,
+            beta=0.0,
+            d_cutoff=0.5,
+            reset_gap_us=2000,
+        ),
+        filter_case("half-turns", "170 deg steps about z, the shorter way round", t[:12], origin, turns),
+        filter_case("late", "t near 2^52 us", 2**52 + t[:20], path_x[:20], path_q[:20]),
+    ]
+    bad = [
+        ("translation-2", [0.0, 0.0], [0.0, 0.0, 0.0, 1.0]),
+        ("translation-4", [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]),
+        ("quaternion-3", [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]),
+        ("quaternion-zero", [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]),
+    ]
+    refusals = []
+    for name, x, q in bad:
+        try:
+            pose_filter.PoseFilter().update(0, x, q)
+        except ValueError as e:
+            rule = str(e).split(", got")[0]
+            refusals.append({"name": name, "translation": x, "quaternion": q, "error": rule})
+        else:
+            raise AssertionError(f"the reference filter took {name}")
+    return {"cases": cases, "refusals": refusals}
+
+
 def generate(out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     files = {
@@ -280,6 +354,7 @@ def generate(out: Path) -> list[Path]:
         "sampling.json": {"cases": sampling()},
         "refusals.json": {"cases": refusals()},
         "reader.json": {"cases": reader()},
+        "filter.json": filters(),
     }
     written = []
     for name, content in files.items():

@@ -13,6 +13,8 @@ See docs/CLIENTS.md.
 
 from pepnet_client.aio import AsyncPoseClient
 from pepnet_client.client import PoseClient
+from pepnet_client.filter import PoseFilter
+from pepnet_client.local import LocalPoseModel  # onnxruntime is imported when a model is loaded
 from pepnet_client.pose import Pose, PoseError
 from pepnet_client.session import Backoff, StreamSession, StreamStats
 from pepnet_client.windower import Window, Windower
@@ -20,9 +22,11 @@ from pepnet_client.windower import Window, Windower
 __all__ = [
     "AsyncPoseClient",
     "Backoff",
+    "LocalPoseModel",
     "Pose",
     "PoseClient",
     "PoseError",
+    "PoseFilter",
     "StreamSession",
     "StreamStats",
     "Window",

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from pepnet_client.client import PoseClient
 from pepnet_client.files import read_events, write_tum
+from pepnet_client.filter import PoseFilter
 from pepnet_client.pose import Pose, PoseError
 from pepnet_client.windower import Window, Windower
 
@@ -27,6 +28,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     s.add_argument("--token", default=None, help="the server's bearer token")
     s.add_argument("--max-in-flight", type=int, default=32)
     s.add_argument("--window-timeout", type=float, default=30.0, help="seconds before a window is given up")
+    s.add_argument(
+        "--smooth", action="store_true", help="smooth the poses with the SDK's PoseFilter (one-euro)"
+    )
     s.add_argument("--quiet", action="store_true", help="no progress line")
     args = parser.parse_args(argv)
     return stream(args)
@@ -43,7 +47,10 @@ def stream(args: argparse.Namespace) -> int:
             client.wait_until_ready(timeout_s=args.window_timeout)
             n = client.model_info().num_points
             session = client.stream(
-                windows(args.file, n), fallback_targets=fallbacks, max_in_flight=args.max_in_flight
+                windows(args.file, n),
+                fallback_targets=fallbacks,
+                max_in_flight=args.max_in_flight,
+                filter=PoseFilter() if args.smooth else None,
             )
             start = time.monotonic()
 

@@ -16,6 +16,7 @@ iterator is pulled only when a slot is free (policy "all"). Policy "latest"
 pulls the caller's iterator eagerly in a thread (a live camera) and keeps at
 most `max_unsent` windows waiting; when the server falls behind the oldest
 waiting windows are dropped (`stats.dropped` counts them; they get no answer).
+`filter`: a PoseFilter that smooths the poses yielded (refusals pass through).
 
 Threads: the caller's thread runs the session loop and yields the answers;
 gRPC's request thread pulls the caller's iterator (policy "all"); one reader
@@ -36,6 +37,7 @@ from typing import Any, Literal, TypedDict, Unpack
 
 import grpc
 
+from pepnet_client.filter import PoseFilter
 from pepnet_client.pose import Pose, PoseError
 from pepnet_client.proto_gen import pose_service_pb2 as pb
 from pepnet_client.proto_gen import pose_service_pb2_grpc as pb_grpc
@@ -122,6 +124,7 @@ class StreamOptions(TypedDict, total=False):
     max_failures: int | None
     seed: int | None
     channel_options: Sequence[tuple[str, Any]]
+    filter: PoseFilter | None
 
 
 class StreamSession:
@@ -195,6 +198,7 @@ class _Core:
         max_failures: int | None = None,
         seed: int | None = None,
         channel_options: Sequence[tuple[str, Any]] = (),
+        filter: PoseFilter | None = None,
     ):
         if not targets:
             raise ValueError("targets: give at least one gRPC target")
@@ -210,6 +214,7 @@ class _Core:
         self.max_in_flight, self.policy, self.max_unsent = max_in_flight, policy, max_unsent
         self.window_timeout_s, self.backoff, self.max_failures = window_timeout_s, backoff, max_failures
         self.channel_options = list(channel_options)
+        self.filter = filter
         self.stats = StreamStats()
         self._rng = random.Random(seed)
         self._deadline = None if timeout_s is None else time.monotonic() + timeout_s
@@ -307,6 +312,8 @@ class _Core:
             self._cv.notify_all()
         if isinstance(out, Pose):
             self.stats.poses += 1
+            if self.filter is not None:
+                out = self.filter.apply(out)
         else:
             self.stats.refused += 1
         return out
