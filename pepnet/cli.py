@@ -305,6 +305,13 @@ def export_model(
     ] = None,
     variant: Annotated[str | None, typer.Option(help="Refuse a checkpoint of any other variant.")] = None,
     max_batch_size: Annotated[int, typer.Option(help="Triton's max_batch_size.")] = 32,
+    triton_kind: Annotated[
+        str, typer.Option(help="Triton instances on the cpu, or on every gpu (onnxruntime's CUDA provider).")
+    ] = "cpu",
+    triton_instances: Annotated[int, typer.Option(help="Triton instances (per GPU with gpu).")] = 1,
+    triton_threads: Annotated[
+        int | None, typer.Option(help="onnxruntime intra-op threads per Triton instance (0: one per core).")
+    ] = None,
 ) -> None:
     """Export a checkpoint to ONNX: events (x px, y px, t us) in, metres, radians and quaternion out."""
     import tempfile
@@ -320,7 +327,10 @@ def export_model(
         with tempfile.TemporaryDirectory() as tmp:
             model = export_onnx(ckpt, out or Path(tmp) / "model.onnx", variant=variant)
             if triton_repo:
-                console.print(f"triton repository: {write_triton_repo(model, triton_repo, max_batch_size)}")
+                root = write_triton_repo(
+                    model, triton_repo, max_batch_size, triton_kind, triton_instances, triton_threads
+                )
+                console.print(f"triton repository: {root}")
         if out:
             console.print(f"model: {model}")
     except (CheckpointError, ExportError) as err:
