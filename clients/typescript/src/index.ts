@@ -15,4 +15,5 @@ export type { LocalOptions } from "./local";
 export { FILTER_DEFAULTS, PoseFilter, eulerXyz } from "./filter";
 export type { PoseFilterOptions, Quat, Vec3 } from "./filter";
 export { micros, readEvents, tumLine } from "./files";
+export { parseEvents } from "./eventtext";
 export type { EventChunk } from "./files";

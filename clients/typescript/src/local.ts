@@ -2,7 +2,8 @@
 // rules and the same Pose type as PoseClient. onnxruntime-node is an optional peer dependency:
 // `npm install onnxruntime-node --ignore-scripts` (its install script only fetches optional CUDA
 // parts; the CPU binaries ship inside the package, so this works offline from a registry mirror).
-import { readFileSync } from "node:fs";
+// In a browser: load the file's bytes with `ort` set to onnxruntime-web (the viewer in server/static
+// does); nothing here needs Node then.
 import type { Pose } from "./pose";
 import { relativePoints, timestampUs, type Window } from "./windower";
 
@@ -25,7 +26,8 @@ export class LocalPoseModel {
     readonly sensorHeight: number,
   ) {}
 
-  static async load(path: string, options: LocalOptions = {}): Promise<LocalPoseModel> {
+  /** From a file path, or the file's bytes (a browser has no paths). */
+  static async load(model: string | Uint8Array, options: LocalOptions = {}): Promise<LocalPoseModel> {
     let ort = options.ort;
     if (!ort) {
       try {
@@ -34,9 +36,10 @@ export class LocalPoseModel {
         throw new Error("LocalPoseModel needs onnxruntime-node: npm install onnxruntime-node --ignore-scripts");
       }
     }
-    let bytes: Buffer;
+    const path = typeof model === "string" ? model : "model";
+    let bytes: Uint8Array;
     try {
-      bytes = readFileSync(path);
+      bytes = typeof model === "string" ? require("node:fs").readFileSync(model) : model;
     } catch {
       throw new RangeError(`path: no such model file ${path}`);
     }
@@ -83,9 +86,9 @@ export class LocalPoseModel {
     const poses: Pose[] = [];
     for (const w of batch) {
       const events = new this.ort.Tensor("float32", relativePoints(w, this.numPoints), [1, this.numPoints, 3]);
-      const start = process.hrtime.bigint();
+      const start = performance.now(); // Node's and the browser's clock alike
       const out = await this.session.run({ events }, [...OUTPUTS]);
-      const computeUs = Number((process.hrtime.bigint() - start) / 1000n);
+      const computeUs = Math.round((performance.now() - start) * 1000);
       const [t, q, e] = OUTPUTS.map((k) => Array.from(out[k].data as Float32Array));
       poses.push({
         seq: w.seq,
