@@ -21,6 +21,7 @@ from pepnet.server.oip import oip_router
 from pepnet.server.openapi import PROTOBUF, document
 from pepnet.server.schemas import PoseJSON, PoseResponseJSON
 from pepnet.server.validation import Limits, Window, require_model, windows_from_json
+from pepnet.server.viewer import is_page, viewer_router
 
 PROTOBUF_TYPES = {PROTOBUF, "application/protobuf", "application/vnd.google.protobuf"}
 HEALTH_PATHS = {"/v2/health/live", "/v2/health/ready"}
@@ -109,6 +110,7 @@ def create_app(engine: Engine) -> Gate:
         return Response(engine.metrics.render(), media_type="text/plain; version=0.0.4")
 
     app.include_router(oip_router(engine, bodies))
+    app.include_router(viewer_router(engine, bodies))
     gate = Gate(app, engine, bodies)
     document(app, engine, gate.is_open)
     return gate
@@ -133,7 +135,11 @@ class Gate:
         self.open_health = s.auth_open_health
 
     def is_open(self, path: str) -> bool:
-        return path in self.open_paths or (self.open_health and OPEN_MODEL_READY.fullmatch(path) is not None)
+        return (
+            path in self.open_paths
+            or is_page(path)
+            or (self.open_health and OPEN_MODEL_READY.fullmatch(path) is not None)
+        )
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
