@@ -14,6 +14,8 @@ packages=(
   # the server image test (docker/test-image.sh): buildah builds and mounts, debootstrap makes the
   # stand-in base when the Python image cannot be pulled, util-linux has unshare and nsenter
   buildah debootstrap util-linux
+  # the viewer page's browser test (tests/test_viewer.py): headless Chromium and its WebDriver
+  chromium chromium-driver
 )
 
 say() { echo "system-deps: $*" >&2; }
