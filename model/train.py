@@ -5,7 +5,7 @@ The run, step by step:
    per ground-truth pose as in the paper's protocol, or "stream", the
    server's consecutive windows; model/data/windows.py), optionally thinned
    to `max_windows` evenly spaced ones, labelled, and split into train / test
-   (random or novel, SPEC section 2); a validation part is carved out of the
+   (random or novel, docs/DESIGN.md, splits); a validation part is carved out of the
    training part, never out of the test part;
    with `sampling = "fixed"` a window's N points are those of the
    deterministic rule, and PEPNet's FPS / KNN indices are computed once per
@@ -32,7 +32,7 @@ import math
 import os
 import random
 import time
-import tomllib
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -50,84 +50,9 @@ from pepnet.model.checkpoint import LabelStats, load_checkpoint, save_checkpoint
 from pepnet.model.data.dataset import WindowDataset
 from pepnet.model.data.samples import batch_samples
 from pepnet.model.data.types import Sequence
-from pepnet.model.data.windows import WINDOW_KINDS, WindowLabels
-from pepnet.model.loss import LOSSES, PoseLoss
-
-
-@dataclass
-class TrainConfig:
-    sequences: list[str] = field(default_factory=list)  # IJRR-layout folders or zips
-    out: str = "runs/train"
-    model: str = "pepnet-tiny"  # pepnet, pepnet-tiny or baseline
-    split: str = "random"  # random or novel
-    windows: str = "pose"  # pose (one per ground-truth pose, the paper's protocol) or stream
-    sampling: str = "fixed"  # fixed (deterministic rule, sampling indices cached) or random (N of N + 1)
-    loss: str = "norm"  # norm (the paper's ||.||_2 terms) or mse (squared, as the authors' code)
-    amp: bool = False  # bf16 autocast for the forward pass (CPUs with AMX, recent GPUs)
-    arch: dict = field(default_factory=dict)  # changes to the network's config (ablations): {"pool": "max"}
-    # augmentation (point networks): Gaussian noise of this std on the training points' normalised
-    # (x, y, t), drawn per step after sampling, so the cached neighbourhoods stay those of the events
-    jitter: float = 0.0
-    test_fraction: float = 0.3
-    val_fraction: float = 0.1  # of the training windows
-    max_windows: int | None = None  # per sequence, evenly spaced; None keeps all
-    num_points: int = 1024
-    epochs: int = 30
-    batch_size: int = 32  # per process
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    alpha: float = 0.5
-    beta: float = 0.5
-    seed: int = 0  # the split, and the training run unless init_seed is given
-    init_seed: int | None = None  # weights, batch order, draws and dropout alone: run-to-run spread
-    num_workers: int = 0
-    threads: int | None = None  # torch threads per process; None leaves torch's default
-    device: str = "auto"  # auto, cpu or cuda
-    resume: str | None = None  # a last.pt to continue from
-
-    def __post_init__(self) -> None:
-        if self.model not in networks.MODELS:
-            raise ValueError(f"model: must be one of {list(networks.MODELS)}, got {self.model!r}")
-        for name, allowed in (
-            ("split", ("random", "novel")),
-            ("windows", WINDOW_KINDS),
-            ("sampling", ("fixed", "random")),
-            ("loss", LOSSES),
-        ):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name}: must be one of {list(allowed)}, got {getattr(self, name)!r}")
-        if not 0 < self.test_fraction < 1 or not 0 < self.val_fraction < 1:
-            raise ValueError("test_fraction and val_fraction: must lie strictly between 0 and 1")
-        for name in ("epochs", "batch_size", "num_points"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}: must be at least 1, got {getattr(self, name)}")
-        if self.batch_size < 2:
-            raise ValueError("batch_size: BatchNorm needs at least 2 windows per batch")
-        if not 0 <= self.jitter < 0.1:
-            raise ValueError(
-                f"jitter: must be >= 0 and below 0.1 (a std on coordinates in [0, 1]), got {self.jitter}"
-            )
-        if self.jitter and self.model in networks.BASELINES:
-            raise ValueError(f"jitter: applies to the point networks only, not to {self.model!r}")
-
-    @property
-    def run_seed(self) -> int:
-        return self.seed if self.init_seed is None else self.init_seed
-
-    @classmethod
-    def from_toml(cls, path: str | Path, **overrides: object) -> TrainConfig:
-        """A TOML file of TrainConfig keys; overrides that are not None win (the command's flags)."""
-        path = Path(path)
-        try:
-            values = tomllib.loads(path.read_text())
-        except (OSError, tomllib.TOMLDecodeError) as err:
-            raise ValueError(f"config: cannot read {path}: {err}") from None
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"config: {path} has unknown keys {unknown}; known keys are {sorted(known)}")
-        return cls(**{**values, **{k: v for k, v in overrides.items() if v is not None}})
-
+from pepnet.model.data.windows import WindowLabels
+from pepnet.model.loss import PoseLoss
+from pepnet.model.train_config import TrainConfig
 
 # ---------------------------------------------------------------- data
 
@@ -317,8 +242,7 @@ class Run:
     model: nn.Module  # what the steps call: the network, or its DistributedDataParallel wrapper
     optimiser: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LambdaLR
-    train_set: ConcatDataset
-    parts: list  # train_set's datasets (WindowDataset or FrameDataset), which draw anew each epoch
+    parts: list  # the training datasets (WindowDataset or FrameDataset), which draw anew each epoch
     sampler: DistributedSampler
     loader: DataLoader
     val_sets: dict[str, Dataset]
@@ -398,10 +322,25 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
     mean = torch.tensor(stats.mean, dtype=torch.float32, device=procs.device)
     std = torch.tensor(stats.std, dtype=torch.float32, device=procs.device)
     return Run(
-        cfg, procs, splits, stats, network, model, optimiser, scheduler, train_set, parts, sampler, loader,
-        val_sets, _data_summary(cfg, splits, splits[0].sequence.sensor), (mean, std),
-        PoseLoss(cfg.alpha, cfg.beta, cfg.loss), start, best, history,
-    )  # fmt: skip
+        cfg=cfg,
+        procs=procs,
+        splits=splits,
+        stats=stats,
+        network=network,
+        model=model,
+        optimiser=optimiser,
+        scheduler=scheduler,
+        parts=parts,
+        sampler=sampler,
+        loader=loader,
+        val_sets=val_sets,
+        summary=_data_summary(cfg, splits, splits[0].sequence.sensor),
+        standard=(mean, std),
+        loss_fn=PoseLoss(cfg.alpha, cfg.beta, cfg.loss),
+        start=start,
+        best=best,
+        history=history,
+    )
 
 
 def fit_epoch(run: Run, epoch: int) -> dict:
@@ -412,18 +351,7 @@ def fit_epoch(run: Run, epoch: int) -> dict:
         part.set_epoch(epoch)  # fresh random draws of N events, reproducible
     torch.manual_seed(cfg.run_seed * 1000 + epoch)  # dropout: the same per epoch, resumed or not
     record = {"epoch": epoch, "lr": run.optimiser.param_groups[0]["lr"]}
-    record |= _train_epoch(
-        run.model,
-        run.loader,
-        run.optimiser,
-        run.loss_fn,
-        networks.input_key(run.network),
-        run.standard,
-        run.procs,
-        f"epoch {epoch}/{cfg.epochs}",
-        cfg.amp,
-        cfg.jitter,
-    )
+    record |= _train_epoch(run, run.loader, f"epoch {epoch}/{cfg.epochs}")
     run.scheduler.step()
     return record
 
@@ -459,33 +387,23 @@ def end_epoch(run: Run, record: dict) -> None:
     )
 
 
-def _train_epoch(
-    model,
-    loader,
-    optimiser,
-    loss_fn,
-    key: str,
-    standard,
-    procs: Processes,
-    desc: str,
-    amp: bool = False,
-    jitter: float = 0.0,
-) -> dict:
-    """One pass over this process's share of the training windows: its mean loss and the throughput."""
-    mean, std = standard
+def _train_epoch(run: Run, batches: Iterable[dict], desc: str) -> dict:
+    """Steps over batches (an epoch: run.loader): the mean loss and the throughput of all processes."""
+    cfg, procs = run.cfg, run.procs
+    key, (mean, std) = networks.input_key(run.network), run.standard
     total, seen, t0 = 0.0, 0, time.perf_counter()
-    bar = tqdm(loader, desc=desc, unit="batch", disable=not procs.main, mininterval=2)
+    bar = tqdm(batches, desc=desc, unit="batch", disable=not procs.main, mininterval=2)
     for item in bar:
         x = item[key].to(procs.device)
-        if jitter:
-            x = x + jitter * torch.randn_like(x)  # seeded per epoch above: reproducible, also resumed
+        if cfg.jitter:
+            x = x + cfg.jitter * torch.randn_like(x)  # seeded per epoch in fit_epoch, so resumed runs agree
         target = (item["target"].to(procs.device) - mean) / std
-        with torch.autocast(procs.device.type, dtype=torch.bfloat16, enabled=amp):
-            pred = model(x, *batch_samples(item, procs.device))
-        loss = loss_fn(pred.float(), target)
-        optimiser.zero_grad(set_to_none=True)
+        with torch.autocast(procs.device.type, dtype=torch.bfloat16, enabled=cfg.amp):
+            pred = run.model(x, *batch_samples(item, procs.device))
+        loss = run.loss_fn(pred.float(), target)
+        run.optimiser.zero_grad(set_to_none=True)
         loss.backward()
-        optimiser.step()
+        run.optimiser.step()
         total += loss.item() * len(x)
         seen += len(x)
         bar.set_postfix(

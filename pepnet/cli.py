@@ -10,6 +10,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from pepnet.model.train_config import TrainConfig  # torch-free: the train command's options
+from pepnet.options import settings_options
+
 app = typer.Typer(help="PEPNet event-camera pose relocalisation: train, export, serve.", no_args_is_help=True)
 console = Console()
 
@@ -45,55 +48,24 @@ def info(
 
 
 @app.command()
+@settings_options(TrainConfig, positional=("sequences",))
 def train(
-    sequences: Annotated[
-        list[str] | None, typer.Argument(help="IJRR-layout sequence folders or zips.")
-    ] = None,
     config: Annotated[
-        str | None, typer.Option(help="TOML file of training settings; flags override it.")
+        str | None, typer.Option(help="TOML file of these settings (the same names); flags override it.")
     ] = None,
-    out: Annotated[str | None, typer.Option(help="Run folder: last.pt, best.pt, history.json.")] = None,
-    model: Annotated[
-        str | None, typer.Option(help="pepnet, pepnet-tiny, baseline or baseline-tiny (frame CNNs).")
-    ] = None,
-    split: Annotated[str | None, typer.Option(help="random or novel.")] = None,
-    windows: Annotated[
-        str | None, typer.Option(help="pose (one per ground-truth pose) or stream (consecutive).")
-    ] = None,
-    sampling: Annotated[
-        str | None, typer.Option(help="fixed (deterministic, indices cached) or random (N of N + 1).")
-    ] = None,
-    loss: Annotated[str | None, typer.Option(help="norm (the paper's) or mse (the authors' code).")] = None,
-    amp: Annotated[bool | None, typer.Option("--amp/--no-amp", help="bf16 autocast.")] = None,
-    epochs: Annotated[int | None, typer.Option()] = None,
-    batch_size: Annotated[int | None, typer.Option(help="Windows per batch, per process.")] = None,
-    lr: Annotated[float | None, typer.Option()] = None,
-    weight_decay: Annotated[float | None, typer.Option()] = None,
-    max_windows: Annotated[int | None, typer.Option(help="Evenly spaced windows kept per sequence.")] = None,
-    seed: Annotated[int | None, typer.Option()] = None,
-    threads: Annotated[int | None, typer.Option(help="Torch threads per process.")] = None,
-    device: Annotated[str | None, typer.Option(help="auto, cpu or cuda.")] = None,
-    resume: Annotated[
-        str | None, typer.Option(help="Continue from a last.pt (its settings, more epochs).")
-    ] = None,
+    **given: Any,
 ) -> None:
     """Train PEPNet or the frame baseline; run under `torchrun` for several processes (DDP)."""
-    from pepnet.model.train import TrainConfig, resume_config
+    from pepnet.model.train import resume_config
     from pepnet.model.train import train as run
 
-    flags: dict[str, Any] = {
-        "sequences": sequences or None, "out": out, "model": model, "split": split, "windows": windows,
-        "sampling": sampling, "loss": loss, "amp": amp, "epochs": epochs,
-        "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay, "max_windows": max_windows,
-        "seed": seed, "threads": threads, "device": device, "resume": resume,
-    }  # fmt: skip
     try:
         if config:
-            cfg = TrainConfig.from_toml(config, **flags)
-        elif resume:
-            cfg = resume_config(resume, **flags)
+            cfg = TrainConfig.from_toml(config, **given)
+        elif "resume" in given:
+            cfg = resume_config(given["resume"], **given)
         else:
-            cfg = TrainConfig(**{k: v for k, v in flags.items() if v is not None})
+            cfg = TrainConfig(**given)
         run(cfg)
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
@@ -142,7 +114,7 @@ def simulate(
     distortion: Annotated[bool, typer.Option(help="Apply the DAVIS 240C's lens distortion.")] = True,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
-    """Simulate an event-camera sequence with exact ground truth (ESIM-style, SPEC section 4)."""
+    """Simulate an event-camera sequence with exact ground truth (ESIM-style; docs/DESIGN.md, simulator)."""
     from pepnet.model.simulator import EventModel, simulate_sequence
 
     try:
