@@ -122,7 +122,7 @@ class Engine:
         s = self.settings
 
         def build() -> PoseModel:
-            model = PoseModel(s.model, self.metadata, s.intra_op_threads, s.inter_op_threads)
+            model = PoseModel(s.model, self.metadata, s.intra_op_threads, s.inter_op_threads, s.providers)
             model.warm_up(s.max_batch)
             return model
 

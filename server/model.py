@@ -9,6 +9,7 @@ variant in the file's metadata (pepnet.export.metadata).
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,7 +55,12 @@ class PoseModel:
     """An onnxruntime session over a pepnet model file, checked against the contract."""
 
     def __init__(
-        self, path: Path, metadata: ModelMetadata, intra_op_threads: int = 0, inter_op_threads: int = 1
+        self,
+        path: Path,
+        metadata: ModelMetadata,
+        intra_op_threads: int = 0,
+        inter_op_threads: int = 1,
+        providers: Sequence[str] = ("CPUExecutionProvider",),
     ):
         self.path, self.metadata = path, metadata
         options = ort.SessionOptions()
@@ -63,9 +69,18 @@ class PoseModel:
         options.inter_op_num_threads = inter_op_threads
         options.log_severity_level = 3  # onnxruntime's own warnings would break the JSON logs
         try:
-            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(str(path), options, providers=list(providers))
         except Exception as err:
             raise ModelError(f"model: onnxruntime cannot load {path} ({err})") from None
+        # a provider that fails to start (no GPU, no CUDA libraries) is dropped with a warning only
+        started = self.session.get_providers()
+        for i, name in enumerate(providers):
+            if name not in started:
+                raise ModelError(
+                    f"providers: onnxruntime could not start {name} for {path} (started: "
+                    f"{', '.join(started)}; for CUDA: no GPU, or a CUDA or cuDNN library missing), "
+                    f"got {name!r} at index {i}"
+                )
         self._check_contract()
 
     @property

@@ -6,10 +6,10 @@ Flags given to `pepnet serve` win over the environment, which wins over these de
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from pepnet import BUNDLED_MODEL
 
@@ -68,6 +68,12 @@ class ServerSettings(BaseSettings):
     request_timeout_s: float = Field(10.0, gt=0, description="deadline of a request that sets none")
     intra_op_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads (0: one per core)")
     inter_op_threads: int = Field(1, ge=0, description="onnxruntime inter-op threads")
+    providers: Annotated[tuple[str, ...], NoDecode] = Field(
+        ("CPUExecutionProvider",),
+        description="onnxruntime execution providers, comma-separated, first choice first; nodes a "
+        "provider has no kernel for run on the next (CUDAExecutionProvider,CPUExecutionProvider: the "
+        "onnxruntime-gpu package)",
+    )
 
     # Input limits
     min_events: int | None = Field(None, ge=1, description="fewest events per window (default and floor: N)")
@@ -107,6 +113,28 @@ class ServerSettings(BaseSettings):
         "info", description="debug, info, warning or error"
     )
     access_log: bool = Field(True, description="one JSON line per request")
+
+    @field_validator("providers", mode="before")
+    @classmethod
+    def _split(cls, value: object) -> object:
+        return tuple(p.strip() for p in value.split(",")) if isinstance(value, str) else value
+
+    @field_validator("providers")
+    @classmethod
+    def _available(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        import onnxruntime as ort  # here, not at import: `pepnet serve --help` reads these fields
+
+        if not value:
+            raise ValueError("must name at least one execution provider")
+        available = ort.get_available_providers()
+        for i, name in enumerate(value):
+            if name not in available:
+                raise ValueError(
+                    f"must be providers this onnxruntime build has ({', '.join(available)}; the GPU "
+                    f"ones come with the onnxruntime-gpu package in place of onnxruntime), "
+                    f"got {name!r} at index {i}"
+                )
+        return value
 
     @model_validator(mode="after")
     def _check(self) -> ServerSettings:
