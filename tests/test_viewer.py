@@ -18,6 +18,7 @@ from server_support import ServerThread
 
 from pepnet import BUNDLED_MODEL
 from pepnet.events import cut_windows
+from pepnet.filter import smooth
 from pepnet.model.data.eventtext import parse_events
 from pepnet.server.viewer import STATIC
 
@@ -216,6 +217,19 @@ def test_viewer_in_chromium_draws_both_feeds_with_the_servers_poses(server, tmp_
             shown_last = [float(v) for v in text.split()]
             np.testing.assert_allclose(shown_last, expected[-1]["translation"], atol=1e-5)
             assert float(driver.find_element("id", "latency").text) > 0
+
+        # The pose filter toggle: the SDK's PoseFilter over the page's poses, as the reference's.
+        driver.find_element("id", "filter").click()
+        raw = driver.execute_script("return window.pepnetViewer.poses")
+        filtered = driver.execute_script("return window.pepnetViewer.filtered")
+        x, q = smooth(
+            [p["timestampUs"] for p in raw], [p["translation"] for p in raw], [p["quaternion"] for p in raw]
+        )
+        np.testing.assert_allclose([p["translation"] for p in filtered], x, atol=1e-12)
+        np.testing.assert_allclose([p["quaternion"] for p in filtered], q, atol=1e-12)
+        shown_last = [float(v) for v in driver.find_element("id", "translation").text.split()]
+        np.testing.assert_allclose(shown_last, x[-1], atol=1e-6)
+        assert not np.allclose(x[1:], [p["translation"] for p in raw][1:], atol=1e-6)
 
         # The trajectory as drawn: every point of the path and the middle of every segment is ink
         # (within a pixel), where the canvas's corner is background.

@@ -13,13 +13,25 @@ ort.env.wasm.numThreads = 1; // more need a cross-origin-isolated page; one wind
 const $ = (id) => document.getElementById(id);
 const view = new TrajectoryView($("view"));
 const RATE_OVER = 30; // poses/s over the last this many arrivals
-let run = { feed: "-", poses: [], truth: [], arrivals: [], state: "idle", error: null, abort: new AbortController() };
+const fresh = (feed, state) => ({
+  feed,
+  state,
+  poses: [], // as the model answered
+  filtered: [], // through the pose filter
+  filter: new sdk.PoseFilter(),
+  truth: [],
+  arrivals: [], // performance.now() of each pose
+  error: null,
+  abort: new AbortController(),
+});
+let run = fresh("-", "idle");
 let model; // the LocalPoseModel, loaded on first use
 
 window.pepnetViewer = {
   get state() { return run.state; },
   get error() { return run.error; },
   get poses() { return run.poses; },
+  get filtered() { return run.filtered; },
   get truth() { return run.truth; },
   screenPoints: () => view.screenPoints(),
 };
@@ -65,20 +77,21 @@ async function showModel() {
   }
 }
 
-/** The path as drawn: the raw poses, or filtered when the toggle is on and the SDK has a filter. */
-const PoseFilter = sdk.PoseFilter;
-$("filter").disabled = !PoseFilter;
-if (!PoseFilter) $("filter").parentElement.title = "this build of the SDK has no PoseFilter";
-$("filter").addEventListener("change", () => draw());
+// The pose filter (the SDK's PoseFilter, one per feed, in stream order): the toggle picks which of
+// the raw and the filtered poses the view and the numbers show.
+$("filter").addEventListener("change", () => {
+  draw();
+  const last = drawn()[run.poses.length - 1];
+  if (last) show(last);
+});
 
 function drawn() {
-  return run.poses;
+  return $("filter").checked ? run.filtered : run.poses;
 }
 
 function draw() {
   const poses = drawn();
-  const last = poses[poses.length - 1];
-  view.set({ pred: poses.map((p) => p.translation), truth: run.truth }, last);
+  view.set({ pred: poses.map((p) => p.translation), truth: run.truth }, poses[poses.length - 1]);
 }
 
 function show(pose) {
@@ -98,15 +111,16 @@ function show(pose) {
 
 function addPose(pose) {
   run.poses.push(pose);
+  run.filtered.push(run.filter.apply(pose));
   run.arrivals.push(performance.now());
-  show(pose);
+  show(drawn()[run.poses.length - 1]);
   draw();
 }
 
 /** Start a feed: the one before it stops, the view empties. */
 async function start(feed, body) {
   run.abort.abort();
-  const mine = { feed, poses: [], truth: [], arrivals: [], state: "running", error: null, abort: new AbortController() };
+  const mine = fresh(feed, "running");
   run = mine;
   draw();
   status(`${feed}: starting`);
