@@ -236,7 +236,7 @@ def _wait_in_flight(s: ServerThread, count: int) -> None:
 
 
 def test_a_grace_period_under_a_second_lets_in_flight_requests_finish():
-    # uvicorn's grace is whole seconds: int(0.9) = 0 s would cancel every in-flight request into a 500
+    # the grace reaches uvicorn as a float: int(0.9) = 0 s would cancel every in-flight request into a 500
     s = ServerThread(grace_period_s=0.9, max_queue_delay_us=100_000)
     statuses, threads = _post_all(s.url, 2)
     _wait_in_flight(s, 2)
