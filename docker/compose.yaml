@@ -34,7 +34,7 @@ services:
     stop_grace_period: 25s
     read_only: true
     tmpfs:
-      - /tmp
+      - /tmp:size=64m  # HOME and caches; as the pod's /tmp (k8s/deployment.yaml, sizeLimit 64Mi)
     cap_drop: [ALL]
     security_opt: ["no-new-privileges:true"]
     deploy:

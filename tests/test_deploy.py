@@ -1,8 +1,9 @@
 """The deployment files (docker/, .dockerignore). This machine has no Docker engine and no cluster,
-so the images are not built here. Instead: every manifest against the Kubernetes schemas, both
-Dockerfiles through hadolint, every `PEPNET_*` name and value through `ServerSettings`, the ports,
-probe paths and health check against a real server, the build context replayed into a wheel, and
-that wheel installed with only `[serve]` into a fresh venv that has no torch and serves."""
+so the images are not built here. Instead: docker/validate.sh (kustomize, the strict Kubernetes
+schemas and the references between the manifests, compose's loader, hadolint) on the files and on
+broken copies of them, every `PEPNET_*` name and value through `ServerSettings`, the ports, probe
+paths and health check against a real server, the build context replayed into a wheel, and that
+wheel installed with only `[serve]` into a fresh venv that has no torch and serves."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import json
 import os
 import re
 import runpy
+import shutil
 import signal
 import socket
 import subprocess
@@ -22,7 +24,6 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-import kubernetes_validate
 import pytest
 import yaml
 from dockerfile_parse import DockerfileParser
@@ -70,7 +71,11 @@ def compose_env() -> dict[str, str]:
 
 
 def k8s_env() -> dict[str, str]:
-    return manifests()["ConfigMap", "pepnet-config"]["data"]
+    """The ConfigMap's data: the KEY=VALUE lines of the env file its generator reads."""
+    (generator,) = manifests()["Kustomization", "kustomization.yaml"]["configMapGenerator"]
+    (env_file,) = generator["envs"]
+    lines = (DOCKER / "k8s" / env_file).read_text().splitlines()
+    return dict(line.split("=", 1) for line in lines if line and not line.startswith("#"))
 
 
 def settings_from(env: dict[str, str], monkeypatch: pytest.MonkeyPatch) -> ServerSettings:
@@ -89,34 +94,69 @@ def seconds(duration: str) -> float:
     return sum(float(n) * {"h": 3600, "m": 60, "s": 1, "ms": 0.001}[u] for n, u in parts)
 
 
-# --- syntax: every file parses, the manifests match the Kubernetes schemas ---
+# --- the validators: docker/validate.sh on the files, and on copies with one mistake each ---
 
 
-def test_every_yaml_parses_and_every_manifest_matches_the_kubernetes_schema():
-    files = sorted(DOCKER.rglob("*.yaml"))
-    assert {f.name for f in files} >= {"compose.yaml", "deployment.yaml", "service.yaml", "hpa.yaml"}
-    for path in files:
-        docs = [d for d in yaml.safe_load_all(path.read_text()) if d is not None]
-        assert docs and all(isinstance(d, dict) for d in docs), path
-    kinds = set()
-    for (kind, _), doc in manifests().items():
-        if kind == "Kustomization":
-            continue
-        # strict: a misspelt or misplaced field fails too
-        kubernetes_validate.validate(doc, kubernetes_validate.latest_version(), strict=True)
-        kinds.add(kind)
-    assert kinds == {"ConfigMap", "Deployment", "Service", "HorizontalPodAutoscaler", "PodDisruptionBudget"}
+def validate(root: Path) -> subprocess.CompletedProcess[str]:
+    script = DOCKER / "validate.sh"
+    env = {**os.environ, "PYTHON": sys.executable}  # its check_k8s.py and hadolint from this venv
+    return subprocess.run(["bash", script, root], capture_output=True, text=True, env=env, timeout=900)
 
 
-def test_the_kustomization_lists_every_manifest():
-    listed = manifests()["Kustomization", "kustomization.yaml"]["resources"]
-    on_disk = {p.name for p in (DOCKER / "k8s").glob("*.yaml")} - {"kustomization.yaml"}
-    assert sorted(listed) == sorted(on_disk)
+@pytest.mark.timeout(900)  # the first run builds docker/validate/ (Go), about 2 to 7 minutes
+def test_the_validators_accept_the_deployment_files():
+    out = validate(DOCKER)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "strict schemas and references ok" in out.stdout and "hadolint ok" in out.stdout
 
 
-def test_hadolint_accepts_both_dockerfiles():
-    out = subprocess.run([BIN / "hadolint", *DOCKERFILES.values()], capture_output=True, text=True)
-    assert out.returncode == 0 and not out.stdout.strip(), out.stdout + out.stderr
+# (file, text, its replacement, what docker/validate.sh says): the schemas alone let the first seven
+# and the ConfigMap name through; each validator has one of its own.
+BROKEN = {
+    "memory unit": ("k8s/deployment.yaml", "memory: 512Mi", "memory: 512MiB", "quantity, got '512MiB'"),
+    "target port": ("k8s/service.yaml", "targetPort: grpc", "targetPort: grcp", "no container port 'grcp'"),
+    "autoscaler target": ("k8s/hpa.yaml", "    name: pepnet\n", "    name: pepent\n", "no such Deployment"),
+    "disruption budget": (
+        "k8s/pdb.yaml", "      app.kubernetes.io/name: pepnet", "      app.kubernetes.io/name: pepent",
+        "PodDisruptionBudget/pepnet: spec.selector: selects no pods",
+    ),
+    "root user": ("k8s/deployment.yaml", "runAsUser: 10001", "runAsUser: 0", "USER 10001:10001, got 0:10001"),
+    "left out": ("k8s/kustomization.yaml", "  - pdb.yaml\n", "", "pdb.yaml: not in the kustomization"),
+    "deployment selector": (
+        "k8s/deployment.yaml", "      app.kubernetes.io/name: pepnet\n  strategy:",
+        "      app.kubernetes.io/name: pepnet\n      app.kubernetes.io/component: api\n  strategy:",
+        "Deployment/pepnet: spec.selector: must match the pod template's labels",
+    ),
+    "config map": ("k8s/deployment.yaml", "name: pepnet-config", "name: pepnet-conf", "named 'pepnet-conf'"),
+    "misspelt field": ("k8s/deployment.yaml", "imagePullPolicy:", "imagePulPolicy:", "'imagePulPolicy' was"),
+    "compose key": ("compose.yaml", "restart: unless-stopped", "restarts: unless-stopped", "restarts"),
+    "root image": ("train.Dockerfile", "USER 10001:10001", "USER root", "DL3002"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", BROKEN)
+def test_the_validators_refuse_a_broken_copy(name: str, tmp_path: Path):
+    path, text, replacement, said = BROKEN[name]
+    shutil.copytree(DOCKER / "k8s", tmp_path / "k8s")
+    for file in ("compose.yaml", "server.Dockerfile", "train.Dockerfile"):
+        shutil.copy(DOCKER / file, tmp_path / file)
+    original = (tmp_path / path).read_text()
+    assert text in original, f"{path} no longer holds {text!r}: update BROKEN"
+    (tmp_path / path).write_text(original.replace(text, replacement, 1))
+    out = validate(tmp_path)
+    assert out.returncode != 0 and said in out.stderr + out.stdout, out.stdout + out.stderr
+
+
+def test_the_config_map_is_generated_with_a_hash_and_the_replicas_spread():
+    """A changed setting must change the pod template (a new ConfigMap name), or the pods keep the old
+    values; the replicas must not all land on one node."""
+    (generator,) = manifests()["Kustomization", "kustomization.yaml"]["configMapGenerator"]
+    assert generator["name"] == "pepnet-config" and "disableNameSuffixHash" not in generator.get(
+        "options", {}
+    )
+    assert [e["configMapRef"]["name"] for e in container()["envFrom"]] == ["pepnet-config"]
+    spread = {c["topologyKey"] for c in pod_spec()["topologySpreadConstraints"]}
+    assert "kubernetes.io/hostname" in spread
 
 
 # --- settings: names, values, ports, probe paths ---
@@ -160,7 +200,7 @@ def test_ports_match_the_server_settings(monkeypatch):
             assert {p["targetPort"] for p in doc["spec"]["ports"]} <= set(ports), kind_name
     annotations = manifests()["Deployment", "pepnet"]["spec"]["template"]["metadata"]["annotations"]
     assert int(annotations["prometheus.io/port"]) == s.http_port
-    for probe in ("readinessProbe", "livenessProbe"):
+    for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
         assert container()[probe]["httpGet"]["port"] == "http"
 
     healthcheck = runpy.run_path(str(DOCKER / "healthcheck.py"))
@@ -188,6 +228,7 @@ def test_probes_metrics_and_the_health_check_against_a_real_server(monkeypatch):
     from server_support import ServerThread
 
     ready = container()["readinessProbe"]["httpGet"]["path"]
+    started = container()["startupProbe"]["httpGet"]["path"]
     live = container()["livenessProbe"]["httpGet"]["path"]
     scrape = manifests()["Deployment", "pepnet"]["spec"]["template"]["metadata"]["annotations"]
     assert compose_server()["healthcheck"]["test"] == ["CMD", "python", "/opt/pepnet/healthcheck.py"]
@@ -202,10 +243,12 @@ def test_probes_metrics_and_the_health_check_against_a_real_server(monkeypatch):
     try:
         port = server.server.http_port
         assert _get(server.url + ready)[0] == 503  # loading: not ready, but alive
+        assert _get(server.url + started)[0] == 503  # and not started: liveness waits
         assert _get(server.url + live)[0] == 200
         assert _healthcheck(port) == 1
         server.call(server.server.load())
         assert _get(server.url + ready)[0] == 200
+        assert _get(server.url + started)[0] == 200
         status, text = _get(server.url + scrape["prometheus.io/path"])
         assert status == 200 and "pepnet_ready 1.0" in text
         assert _healthcheck(port) == 0
@@ -249,12 +292,6 @@ def test_threads_resources_and_security(monkeypatch):
     hpa = manifests()["HorizontalPodAutoscaler", "pepnet"]["spec"]
     assert hpa["scaleTargetRef"] == {"apiVersion": "apps/v1", "kind": "Deployment", "name": "pepnet"}
     assert "replicas" not in manifests()["Deployment", "pepnet"]["spec"]  # the HPA owns the count
-    labels = manifests()["Deployment", "pepnet"]["spec"]["template"]["metadata"]["labels"]
-    for (kind, name), doc in manifests().items():
-        selector = doc.get("spec", {}).get("selector")
-        if selector is not None:
-            selector = selector.get("matchLabels", selector)
-            assert selector.items() <= labels.items(), (kind, name)
 
     (user,) = instructions(DOCKERFILES["server"], "USER")
     uid, gid = (int(x) for x in user.split(":"))
@@ -263,7 +300,9 @@ def test_threads_resources_and_security(monkeypatch):
     assert box["readOnlyRootFilesystem"] and not box["allowPrivilegeEscalation"]
     assert box["capabilities"]["drop"] == ["ALL"]
     assert {m["mountPath"] for m in container()["volumeMounts"]} == {"/tmp"}
-    assert compose_server()["read_only"] and compose_server()["tmpfs"] == ["/tmp"]
+    (tmp,) = pod_spec()["volumes"]
+    assert tmp["emptyDir"] == {"medium": "Memory", "sizeLimit": "64Mi"}
+    assert compose_server()["read_only"] and compose_server()["tmpfs"] == ["/tmp:size=64m"]  # 64 MiB too
 
     # the token comes from a Secret or an env file, never from a committed value
     (token,) = [e for e in container()["env"] if e["name"] == "PEPNET_AUTH_TOKEN"]

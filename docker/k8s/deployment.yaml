@@ -29,6 +29,24 @@ spec:
       # for the batcher to answer what is queued; the kubelet sends SIGKILL when it runs out.
       terminationGracePeriodSeconds: 30
       automountServiceAccountToken: false
+      # The replicas on different nodes, and zones where there are several, so that losing one
+      # takes one pod. ScheduleAnyway: a cluster with fewer nodes than replicas still runs them all.
+      # pod-template-hash: during a rollout the new pods spread among themselves.
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: pepnet
+          matchLabelKeys: [pod-template-hash]
+        - maxSkew: 1
+          topologyKey: topology.kubernetes.io/zone
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: pepnet
+          matchLabelKeys: [pod-template-hash]
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001  # the image's USER
@@ -46,7 +64,7 @@ spec:
               containerPort: 50051
           envFrom:
             - configMapRef:
-                name: pepnet-config
+                name: pepnet-config  # kustomize appends the content's hash (kustomization.yaml)
           env:
             - name: PEPNET_AUTH_TOKEN  # kubectl create secret generic pepnet-auth --from-literal=token=...
               valueFrom:
@@ -57,6 +75,15 @@ spec:
           # Health stays open when a token is set (PEPNET_AUTH_OPEN_HEALTH, default true).
           # The gRPC door has the same two answers: `grpc: {port: 50051, service: pepnet.v1.PoseService}`
           # works as a readiness probe too (plaintext only).
+          # Until the model is loaded and warm (ready), neither liveness nor readiness runs; a pod
+          # that is not ready 2 minutes after its start (60 x 2 s) is restarted.
+          startupProbe:
+            httpGet:
+              path: /v2/health/ready
+              port: http
+            periodSeconds: 2
+            timeoutSeconds: 2
+            failureThreshold: 60
           readinessProbe:
             httpGet:
               path: /v2/health/ready  # 503 while the model loads and from SIGTERM on
@@ -68,7 +95,6 @@ spec:
             httpGet:
               path: /v2/health/live
               port: http
-            initialDelaySeconds: 10
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3
