@@ -13,37 +13,18 @@ import asyncio
 import logging
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-from pepnet.export.metadata import OUTPUTS
 from pepnet.server.core import ServeError
 from pepnet.server.metrics import Metrics
-from pepnet.server.model import Poses
+from pepnet.server.model import Poses, Result
 
 log = logging.getLogger("pepnet.server")
-
-
-@dataclass(frozen=True)
-class Result:
-    """One window's pose, and what it cost."""
-
-    translation: npt.NDArray[np.float32]  # [3]
-    quaternion: npt.NDArray[np.float32]  # [4]
-    euler: npt.NDArray[np.float32]  # [3]
-    queue_s: float
-    compute_s: float
-    batch_size: int
-
-
-def output_tensors(results: Sequence[Result]) -> dict[str, npt.NDArray[np.float32]]:
-    """The windows' poses as the model's outputs [B, width], in the model-file contract's order (the
-    order that the inference protocol's model metadata lists)."""
-    return {name: np.stack([getattr(r, name) for r in results]) for name in OUTPUTS}
 
 
 @dataclass

@@ -6,7 +6,7 @@ A door uses it like this (one `Core` per engine: `engine.core`):
 
     call = engine.core.start("grpc", "Predict", metadata.get("x-request-id"))
     try:
-        if not engine.core.authorised(metadata.get("authorization")):
+        if not engine.core.authorised(authorization_values):
             raise unauthenticated()
         ...                                   # the work; raise ServeError for a refusal
         call.windows = len(windows)           # windows answered with a pose (metrics)
@@ -28,6 +28,7 @@ from __future__ import annotations
 import hmac
 import logging
 import time
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import grpc
@@ -47,6 +48,8 @@ KINDS: dict[str, tuple[int, grpc.StatusCode]] = {
     "unsupported_media_type": (415, grpc.StatusCode.INVALID_ARGUMENT),
     "unauthenticated": (401, grpc.StatusCode.UNAUTHENTICATED),
     "unknown_model": (404, grpc.StatusCode.NOT_FOUND),
+    "not_found": (404, grpc.StatusCode.UNIMPLEMENTED),  # no such REST route (gRPC's own: an unknown method)
+    "method_not_allowed": (405, grpc.StatusCode.UNIMPLEMENTED),
     "too_large": (413, grpc.StatusCode.RESOURCE_EXHAUSTED),
     "queue_full": (429, grpc.StatusCode.RESOURCE_EXHAUSTED),
     "over_budget": (429, grpc.StatusCode.RESOURCE_EXHAUSTED),  # the memory budget for windows is spent
@@ -119,11 +122,16 @@ class Core:
         self.access_log = settings.access_log
         self._token = settings.auth_token.get_secret_value().encode() if settings.auth_token else None
 
-    def authorised(self, authorization: str | None) -> bool:
-        """An `Authorization: Bearer <token>` value (header or metadata), compared in constant time."""
+    def authorised(self, authorization: Sequence[str]) -> bool:
+        """The request's `Authorization` values (headers, or metadata entries): exactly one,
+        `Bearer <token>`, the token compared in constant time. Two are refused, whatever they say
+        (a proxy could read the one the server does not). The scheme's case and the spaces around
+        the token do not matter (RFC 9110: the scheme is case-insensitive)."""
         if self._token is None:
             return True
-        scheme, _, given = (authorization or "").partition(" ")
+        if len(authorization) != 1:
+            return False
+        scheme, _, given = authorization[0].partition(" ")
         return scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), self._token)
 
     def start(self, door: str, route: str, given_request_id: str | None = None) -> Call:

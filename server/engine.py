@@ -15,10 +15,10 @@ import numpy as np
 import numpy.typing as npt
 
 from pepnet.events import relative_points
-from pepnet.server.batcher import Batcher, Result
+from pepnet.server.batcher import Batcher
 from pepnet.server.core import Core, ServeError
 from pepnet.server.metrics import Metrics
-from pepnet.server.model import PoseModel, inspect
+from pepnet.server.model import PoseModel, Result, inspect
 from pepnet.server.parsing import ParsePool
 from pepnet.server.settings import ServerSettings
 from pepnet.server.validation import Limits, Window

@@ -8,7 +8,7 @@ and status mapping, and lenient request parsing.
             ...
         return await unary(engine.core, "Predict", context, work)
 
-    grpc.unary_unary_rpc_method_handler(method, request_deserializer=lenient(pb.PredictRequest), ...)
+    grpc.unary_unary_rpc_method_handler(method, request_deserializer=lenient(pb.PredictRequest, limit), ...)
 """
 
 from __future__ import annotations
@@ -53,25 +53,40 @@ async def unary(
 
 
 class Malformed:
-    """What a message that does not parse becomes, so that the handler answers INVALID_ARGUMENT
-    naming the message (gRPC itself would answer INTERNAL)."""
+    """What a message that does not parse, or is over the limit, becomes, so that the handler
+    answers with our status and reason (gRPC itself would answer INTERNAL without a reason)."""
 
-    def __init__(self, type_name: str, error: Exception):
-        self.message = f"message: not a serialized {type_name} ({error})"
+    def __init__(self, error: ServeError):
+        self.error = error
 
 
-def lenient(request_type: Any) -> Callable[[bytes], Any]:
-    """A request deserializer that turns a message that does not parse into a Malformed."""
+def receive_limit(limit: int) -> int:
+    """grpc's own limit on a received message: twice ours, so that a message a little over ours is
+    refused here, with our reason. grpc refuses bigger ones from their length prefix, without
+    reading them (RESOURCE_EXHAUSTED, no pepnet-reason)."""
+    return 2 * limit
+
+
+def lenient(request_type: Any, limit: int) -> Callable[[bytes], Any]:
+    """A request deserializer that turns a message over `limit` bytes, or one that does not parse,
+    into a Malformed."""
+    name = request_type.DESCRIPTOR.full_name
 
     def parse(raw: bytes) -> Any:
+        if len(raw) > limit:
+            return Malformed(
+                ServeError(
+                    "too_large", f"message: {len(raw)} bytes is over the limit of {limit} bytes", "message"
+                )
+            )
         try:
             return request_type.FromString(raw)
         except DecodeError as err:
-            return Malformed(request_type.DESCRIPTOR.full_name, err)
+            return Malformed(ServeError("malformed", f"message: not a serialized {name} ({err})", "message"))
 
     return parse
 
 
 def refuse_malformed(request: object) -> None:
     if isinstance(request, Malformed):
-        raise ServeError("malformed", request.message, "message")
+        raise request.error

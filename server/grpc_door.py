@@ -22,10 +22,10 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from pepnet.server import kserve, wire
-from pepnet.server.batcher import Result
 from pepnet.server.core import Call, PortError, ServeError, unauthenticated
 from pepnet.server.engine import Engine, State, wait_all
-from pepnet.server.grpc_calls import Malformed, lenient, refuse_malformed, start, unary
+from pepnet.server.grpc_calls import Malformed, lenient, receive_limit, refuse_malformed, start, unary
+from pepnet.server.model import Result
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 from pepnet.server.proto_gen import pose_service_pb2_grpc as pb_grpc
 from pepnet.server.smoothing import stream_filter
@@ -181,7 +181,7 @@ class _Stream:
     def _take(self, request: pb.StreamPosesRequest | Malformed) -> _Read:
         engine = self.engine
         if isinstance(request, Malformed):
-            return _Read(0, 0, error=ServeError("malformed", request.message, "message"))
+            return _Read(0, 0, error=request.error)
         w = request.window
         read = _Read(w.seq, 0)
         try:
@@ -265,13 +265,13 @@ def pose_handlers(servicer: PoseServicer) -> grpc.GenericRpcHandler:
         (False, False): grpc.unary_unary_rpc_method_handler,
         (True, True): grpc.stream_stream_rpc_method_handler,
     }
-    handlers = {}
+    handlers, limit = {}, servicer.engine.settings.grpc_max_message_bytes
     for method in pb.DESCRIPTOR.services_by_name["PoseService"].methods:
         response_type = getattr(pb, method.output_type.name)
         make = kinds[(method.client_streaming, method.server_streaming)]
         handlers[method.name] = make(
             getattr(servicer, method.name),
-            request_deserializer=lenient(getattr(pb, method.input_type.name)),
+            request_deserializer=lenient(getattr(pb, method.input_type.name), limit),
             response_serializer=response_type.SerializeToString,
         )
     return grpc.method_handlers_generic_handler(SERVICE, handlers)
@@ -294,7 +294,8 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
         if handler is None or method in self.open_methods or method.startswith("/grpc.reflection."):
             return handler
         metadata = {k: v for k, v in details.invocation_metadata or () if isinstance(v, str)}
-        if self.core.authorised(metadata.get("authorization")):
+        given = [v for k, v in details.invocation_metadata or () if k == "authorization"]
+        if self.core.authorised([v if isinstance(v, str) else "" for v in given]):
             return handler
         return self._deny(handler, method.rsplit("/", 1)[-1], metadata.get("x-request-id"))
 
@@ -324,7 +325,7 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
 def grpc_options(engine: Engine) -> list[tuple[str, Any]]:
     s = engine.settings
     options: list[tuple[str, Any]] = [
-        ("grpc.max_receive_message_length", s.grpc_max_message_bytes),
+        ("grpc.max_receive_message_length", receive_limit(s.grpc_max_message_bytes)),
         ("grpc.max_send_message_length", s.grpc_max_message_bytes),
         ("grpc.max_concurrent_streams", s.grpc_max_concurrent_streams),
         ("grpc.keepalive_time_ms", int(s.grpc_keepalive_time_s * 1000)),

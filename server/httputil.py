@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import asyncio
-import json
+import re
 from collections.abc import AsyncIterator, Awaitable
 from contextlib import asynccontextmanager
 from typing import TYPE_CHECKING, Any, TypeVar
 
+import jiter
 import orjson
 from fastapi import Request
 from fastapi.responses import Response
@@ -39,7 +40,8 @@ class BodyReader:
     async def read(self, request: Request) -> AsyncIterator[bytes]:
         """The body, its bytes held in the memory budget until the block ends (the answer is ready)."""
         declared, limit = request.headers.get("content-length"), self.limit
-        if declared is not None and declared.isdigit() and int(declared) > limit:
+        length = None if declared is None else byte_count(declared)
+        if length is not None and length > limit:
             raise ServeError(
                 "too_large", f"body: {declared} bytes is over the limit of {limit} bytes", "body"
             )
@@ -106,17 +108,28 @@ def _shutting_down() -> ServeError:
 
 
 def parse_json(body: bytes) -> Any:
+    """A JSON body, read as the client wrote it: a key twice in one object is refused (a proxy that
+    reads the first one would see another request than the server), integers stay exact however
+    big (validation then names the one out of range), and NaN and Infinity are read, so that
+    validation can name their field too. Nesting too deep, bad UTF-8 or no JSON: malformed."""
     try:
-        return orjson.loads(body)
-    except orjson.JSONDecodeError:
-        pass
-    # The standard parser also reads NaN and Infinity, so that validation can name the field.
-    # RecursionError: nesting deeper than Python's stack; ValueError: an integer of more than
-    # 4300 digits, bad UTF-8, or no JSON at all.
-    try:
-        return json.loads(body)
-    except (ValueError, RecursionError) as err:
-        raise ServeError("malformed", f"body: malformed JSON ({_short(err)})", "body") from None
+        return jiter.from_json(body, allow_inf_nan=True, catch_duplicate_keys=True)
+    except ValueError as err:
+        text = str(err)
+        if text.startswith("Detected duplicate key"):
+            message = f"body: {text[9:]} (each key of an object once)"
+        else:
+            message = f"body: malformed JSON ({_short(err)})"
+        raise ServeError("malformed", message, "body") from None
+
+
+DIGITS = re.compile(r"[0-9]{1,18}")  # ASCII digits only: str.isdigit and int() take others too
+
+
+def byte_count(text: str) -> int | None:
+    """A header's byte count (Content-Length, Inference-Header-Content-Length), or None when it is
+    not one."""
+    return int(text) if DIGITS.fullmatch(text) else None
 
 
 def _short(err: Exception) -> str:

@@ -17,7 +17,6 @@ gives reflection one pool with them and the default pool's services.
 from __future__ import annotations
 
 import functools
-import math
 from typing import Any
 
 import grpc
@@ -28,11 +27,11 @@ from google.protobuf import descriptor_pb2, descriptor_pool
 from pepnet import __version__
 from pepnet.export.metadata import INPUT, OUTPUTS
 from pepnet.server import kserve_predict_v2_pb2 as kpb
-from pepnet.server.batcher import output_tensors
 from pepnet.server.core import Call, ServeError, invalid
 from pepnet.server.engine import Engine, State, wait_all
 from pepnet.server.grpc_calls import lenient, refuse_malformed, unary
-from pepnet.server.validation import Limits, check_count, check_points, require_model
+from pepnet.server.model import output_tensors
+from pepnet.server.validation import Limits, require_model, tensor_events
 
 SERVICE = kpb.DESCRIPTOR.services_by_name["GRPCInferenceService"].full_name  # inference.GRPCInferenceService
 VERSION = "1"  # the one version of the served model (as over REST)
@@ -42,43 +41,37 @@ HEALTH_METHODS = {f"/{SERVICE}/{m}" for m in ("ServerLive", "ServerReady", "Mode
 def parse_infer(request: kpb.ModelInferRequest, limits: Limits) -> tuple[npt.NDArray[np.float32], bool]:
     """The events [B, N, 3] of a ModelInferRequest, checked like every other door's windows, and
     whether they came as raw bytes."""
-    if [t.name for t in request.inputs] != [INPUT]:
-        raise invalid(
-            "inputs", f"must be exactly one tensor named {INPUT!r}, got {[t.name for t in request.inputs]}"
-        )
-    tensor = request.inputs[0]
-    where = f"inputs[{INPUT}]"
-    if tensor.datatype != "FP32":
-        raise invalid(f"{where}.datatype", f"must be FP32, got {tensor.datatype!r}")
-    shape, n = list(tensor.shape), limits.num_points
-    if len(shape) != 3 or shape[1:] != [n, 3] or shape[0] < 0:
-        raise invalid(f"{where}.shape", f"must be [B, {n}, 3], got {shape}")
-    check_count(shape[0], limits, f"{where}.shape[0]")
-    count = math.prod(shape)
     raw = len(request.raw_input_contents) > 0
-    if raw and tensor.HasField("contents"):
-        raise invalid(f"{where}.contents", "give the tensor as raw_input_contents or as contents, not both")
-    if raw:
-        if len(request.raw_input_contents) != 1:
+    tensor = request.inputs[0] if request.inputs else kpb.ModelInferRequest.InferInputTensor()
+    where = f"inputs[{INPUT}]"
+
+    def values(count: int) -> npt.NDArray[np.float32]:
+        if raw and tensor.HasField("contents"):
             raise invalid(
-                "raw_input_contents",
-                f"must hold one entry per input (1), got {len(request.raw_input_contents)}",
+                f"{where}.contents", "give the tensor as raw_input_contents or as contents, not both"
             )
-        data = request.raw_input_contents[0]
-        if len(data) != count * 4:
+        if raw:
+            if len(request.raw_input_contents) != 1:
+                raise invalid(
+                    "raw_input_contents",
+                    f"must hold one entry per input (1), got {len(request.raw_input_contents)}",
+                )
+            data = request.raw_input_contents[0]
+            if len(data) != count * 4:
+                raise invalid("raw_input_contents[0]", f"must be {count * 4} bytes (FP32), got {len(data)}")
+            return np.frombuffer(data, dtype="<f4")
+        others = [f.name for f, _ in tensor.contents.ListFields() if f.name != "fp32_contents"]
+        if others:
+            raise invalid(f"{where}.contents.{others[0]}", "an FP32 tensor's values go in fp32_contents only")
+        typed = tensor.contents.fp32_contents
+        if len(typed) != count:
             raise invalid(
-                "raw_input_contents[0]", f"must be {count * 4} bytes (FP32 {shape}), got {len(data)}"
+                f"{where}.contents.fp32_contents", f"holds {len(typed)} numbers, the shape needs {count}"
             )
-        events = np.frombuffer(data, dtype="<f4").reshape(shape)
-    else:
-        values = tensor.contents.fp32_contents
-        if len(values) != count:
-            raise invalid(
-                f"{where}.contents.fp32_contents", f"holds {len(values)} numbers, shape {shape} needs {count}"
-            )
-        events = np.asarray(values, dtype=np.float32).reshape(shape)
-    check_points(events, limits)
-    return np.ascontiguousarray(events, dtype=np.float32), raw
+        return np.asarray(typed, dtype=np.float32)
+
+    names = [t.name for t in request.inputs]
+    return tensor_events(names, tensor.datatype, list(tensor.shape), limits, values), raw
 
 
 def infer_response(
@@ -188,12 +181,12 @@ class KServeServicer:
 def handlers(engine: Engine) -> grpc.GenericRpcHandler:
     """The service's method handlers, from its descriptor, with lenient request parsing."""
     servicer = KServeServicer(engine)
-    methods = {}
+    methods, limit = {}, engine.settings.grpc_max_message_bytes
     for method in kpb.DESCRIPTOR.services_by_name["GRPCInferenceService"].methods:
         response_type = getattr(kpb, method.output_type.name)
         methods[method.name] = grpc.unary_unary_rpc_method_handler(
             getattr(servicer, method.name),
-            request_deserializer=lenient(getattr(kpb, method.input_type.name)),
+            request_deserializer=lenient(getattr(kpb, method.input_type.name), limit),
             response_serializer=response_type.SerializeToString,
         )
     return grpc.method_handlers_generic_handler(SERVICE, methods)

@@ -34,6 +34,24 @@ class Poses:
     euler: npt.NDArray[np.float32]
 
 
+@dataclass(frozen=True)
+class Result:
+    """One window's pose (its row of a batch's Poses), and what it cost."""
+
+    translation: npt.NDArray[np.float32]  # [3]
+    quaternion: npt.NDArray[np.float32]  # [4]
+    euler: npt.NDArray[np.float32]  # [3]
+    queue_s: float
+    compute_s: float
+    batch_size: int
+
+
+def output_tensors(results: Sequence[Result]) -> dict[str, npt.NDArray[np.float32]]:
+    """The windows' poses as the model's outputs [B, width], in the model-file contract's order (the
+    order that the inference protocol's model metadata lists)."""
+    return {name: np.stack([getattr(r, name) for r in results]) for name in OUTPUTS}
+
+
 def inspect(path: Path) -> tuple[ModelMetadata, str]:
     """The metadata and sha256 of a model file; fast, so that start-up fails before opening any port."""
     if path == BUNDLED_MODEL and not path.is_file():

@@ -10,23 +10,24 @@ three outputs. It shares the batcher with every other route.
 from __future__ import annotations
 
 import functools
-import math
-from typing import Any
+import itertools
+from typing import Annotated, Any
 
 import numpy as np
+import numpy.typing as npt
 import orjson
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
-from pydantic import ValidationError
+from pydantic import Strict, TypeAdapter, ValidationError
 
 from pepnet import __version__
 from pepnet.export.metadata import INPUT, OUTPUTS
-from pepnet.server.batcher import output_tensors
-from pepnet.server.core import ServeError, invalid
+from pepnet.server.core import invalid
 from pepnet.server.engine import Engine, State, wait_all
-from pepnet.server.httputil import BodyReader, json_response, unless_disconnected
+from pepnet.server.httputil import BodyReader, byte_count, json_response, parse_json, unless_disconnected
+from pepnet.server.model import output_tensors
 from pepnet.server.schemas import InferRequest, OutputWanted
-from pepnet.server.validation import Limits, check_count, check_points, require_model
+from pepnet.server.validation import Limits, describe, require_model, tensor_events, validation_error
 
 VERSION = "1"
 BINARY_HEADER = "inference-header-content-length"
@@ -36,59 +37,68 @@ def _split_body(body: bytes, header_length: str | None) -> tuple[bytes, bytes]:
     """The binary tensor extension: a JSON header of the declared length, then raw tensor bytes."""
     if header_length is None:
         return body, b""
-    if not header_length.isdigit() or int(header_length) > len(body):
-        raise invalid("Inference-Header-Content-Length", f"must be a byte count <= the body's {len(body)}")
-    n = int(header_length)
+    n = byte_count(header_length)
+    if n is None or n > len(body):
+        raise invalid(
+            "Inference-Header-Content-Length",
+            f"must be a byte count <= the body's {len(body)}, got {describe(header_length)}",
+        )
     return body[:n], body[n:]
+
+
+FP32_MAX = float(np.finfo(np.float32).max)
+NUMBERS = TypeAdapter(list[Annotated[float, Strict()]])  # JSON numbers; not strings or booleans
+
+
+def json_values(data: list[Any] | None, count: int) -> npt.NDArray[np.float32]:
+    """An FP32 tensor's JSON `data`, flat or nested, as `count` float32 numbers."""
+    field = f"inputs[{INPUT}].data"
+    if data is None:
+        raise invalid(field, "required (or binary_data_size with the binary tensor extension)")
+    while data and all(isinstance(v, list) for v in data):  # nested: row-major, flattened
+        data = list(itertools.chain.from_iterable(data))
+    try:
+        values = np.asarray(NUMBERS.validate_python(data), dtype=np.float64)
+    except ValidationError as err:
+        raise validation_error(err, field) from None
+    if values.size != count:
+        raise invalid(field, f"holds {values.size} numbers, the shape needs {count}")
+    big = np.abs(values) > FP32_MAX  # would be infinities as float32 (NaN is caught by check_points)
+    if big.any():
+        i = int(np.argmax(big))
+        raise invalid(
+            field, f"must be within the FP32 range (+-{FP32_MAX:.7g}), got {values[i]:g} at index {i}"
+        )
+    return values.astype(np.float32)
 
 
 def parse_infer(body: bytes, header_length: str | None, limits: Limits) -> tuple[InferRequest, np.ndarray]:
     head, binary = _split_body(body, header_length)
     try:
-        request = InferRequest.model_validate_json(head)
+        request = InferRequest.model_validate(parse_json(head))
     except ValidationError as err:
-        first = err.errors()[0]
-        kind = "malformed" if first["type"] == "json_invalid" else "invalid_argument"
-        field = ".".join(str(p) for p in first["loc"]) or "body"
-        raise ServeError(kind, f"{field}: {first['msg']}", field) from None
-    if [t.name for t in request.inputs] != [INPUT]:
-        raise invalid(
-            "inputs", f"must be exactly one tensor named {INPUT!r}, got {[t.name for t in request.inputs]}"
-        )
+        raise validation_error(err) from None
     tensor = request.inputs[0]
-    if tensor.datatype != "FP32":
-        raise invalid(f"inputs[{INPUT}].datatype", f"must be FP32, got {tensor.datatype!r}")
-    shape, n = tensor.shape, limits.num_points
-    if len(shape) != 3 or shape[1:] != [n, 3] or shape[0] < 0:
-        raise invalid(f"inputs[{INPUT}].shape", f"must be [B, {n}, 3], got {shape}")
-    check_count(shape[0], limits, f"inputs[{INPUT}].shape[0]")
-    count = math.prod(shape)
-    size = tensor.parameters.get("binary_data_size")
-    if size is not None:
+    size = tensor.parameters.binary_data_size
+
+    def values(count: int) -> npt.NDArray[np.float32]:
+        if size is None:
+            return json_values(tensor.data, count)
         if size != count * 4 or len(binary) != size:
             raise invalid(
                 f"inputs[{INPUT}].parameters.binary_data_size",
-                f"must be {count * 4} bytes (FP32 {shape}) and match the bytes sent ({len(binary)})",
+                f"must be {count * 4} bytes (FP32 {tensor.shape}) and match the bytes sent ({len(binary)})",
             )
-        events = np.frombuffer(binary, dtype="<f4").reshape(shape)
-    else:
-        try:
-            events = np.asarray(tensor.data, dtype=np.float32)
-        except (ValueError, TypeError):
-            raise invalid(f"inputs[{INPUT}].data", "must be a (nested) list of numbers") from None
-        if events.size != count:
-            raise invalid(
-                f"inputs[{INPUT}].data", f"holds {events.size} numbers, shape {shape} needs {count}"
-            )
-        events = events.reshape(shape)
-    check_points(events, limits)
+        return np.frombuffer(binary, dtype="<f4")
+
+    events = tensor_events([t.name for t in request.inputs], tensor.datatype, tensor.shape, limits, values)
     # the request without its data (now `events`): what a parser process sends back stays small
-    return request.model_copy(update={"inputs": []}), np.ascontiguousarray(events)
+    return request.model_copy(update={"inputs": []}), events
 
 
 def infer_response(request: InferRequest, name: str, outputs: dict[str, np.ndarray]) -> Response:
     wanted = request.outputs or [OutputWanted(name=k) for k in outputs]
-    binary_default = bool(request.parameters.get("binary_data_output", False))
+    binary_default = bool(request.parameters.binary_data_output)
     header: dict[str, Any] = {"model_name": name, "model_version": VERSION, "outputs": []}
     if request.id is not None:
         header["id"] = request.id
@@ -98,7 +108,8 @@ def infer_response(request: InferRequest, name: str, outputs: dict[str, np.ndarr
             raise invalid("outputs", f"no output {want.name!r}; the outputs are {list(outputs)}")
         value = outputs[want.name]
         out: dict[str, Any] = {"name": want.name, "datatype": "FP32", "shape": list(value.shape)}
-        if want.parameters.get("binary_data", binary_default):
+        binary = want.parameters.binary_data
+        if binary_default if binary is None else binary:
             raw = value.astype("<f4").tobytes()
             out["parameters"] = {"binary_data_size": len(raw)}
             chunks.append(raw)
@@ -128,12 +139,14 @@ def oip_router(engine: Engine, bodies: BodyReader) -> APIRouter:
     async def server_metadata() -> Response:
         return json_response({"name": "pepnet", "version": __version__, "extensions": ["binary_tensor_data"]})
 
-    @router.get("/health/live", summary="200 while the process runs")
+    @router.api_route("/health/live", methods=["GET", "HEAD"], summary="200 while the process runs")
     async def live() -> Response:
         return json_response({"live": True})
 
-    @router.get(
-        "/health/ready", summary="200 when the model is loaded and warm and the server is not draining"
+    @router.api_route(
+        "/health/ready",
+        methods=["GET", "HEAD"],
+        summary="200 when the model is loaded and warm and the server is not draining",
     )
     async def server_ready() -> Response:
         return ready()
@@ -152,7 +165,9 @@ def oip_router(engine: Engine, bodies: BodyReader) -> APIRouter:
             }
         )
 
-    @router.get("/models/{model}/ready", summary="200 when the model can answer")
+    @router.api_route(
+        "/models/{model}/ready", methods=["GET", "HEAD"], summary="200 when the model can answer"
+    )
     async def model_ready(model: str) -> Response:
         require_model(model, name)
         return ready()

@@ -65,7 +65,7 @@ def _build(doc: dict[str, Any], engine: Engine, is_open: Callable[[str], bool]) 
     error = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorJSON"}}}
     for path, operations in doc["paths"].items():
         for method, op in operations.items():
-            statuses = ROUTE_ERRORS.get((method, path), ())
+            statuses = ROUTE_ERRORS.get(("get" if method == "head" else method, path), ())
             if token and not is_open(path):
                 op["security"] = [{"bearer": []}]
                 statuses += (401,)

@@ -10,6 +10,7 @@ import re
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
 from starlette.datastructures import Headers
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import Message, Receive, Scope, Send
 
 from pepnet import __version__
@@ -20,12 +21,13 @@ from pepnet.server.httputil import BodyReader, json_response, parse_json, unless
 from pepnet.server.oip import oip_router
 from pepnet.server.openapi import PROTOBUF, document
 from pepnet.server.schemas import PoseJSON, PoseResponseJSON
-from pepnet.server.validation import Limits, Window, require_model, windows_from_json
+from pepnet.server.validation import Limits, Window, describe, require_model, windows_from_json
 from pepnet.server.viewer import is_page, viewer_router
 
 PROTOBUF_TYPES = {PROTOBUF, "application/protobuf", "application/vnd.google.protobuf"}
 HEALTH_PATHS = {"/v2/health/live", "/v2/health/ready"}
 OPEN_MODEL_READY = re.compile(r"/v2/models/[^/]+/ready")  # a health check too (open-health rule)
+MILLISECONDS = re.compile(r"[0-9]{1,15}(\.[0-9]{0,6})?")
 DOC_PATHS = {"/docs", "/docs/oauth2-redirect", "/openapi.json", "/redoc"}
 
 
@@ -33,11 +35,10 @@ def timeout_header(request: Request) -> float | None:
     raw = request.headers.get("x-timeout-ms")
     if raw is None:
         return None
-    try:
-        ms = float(raw)
-    except ValueError:
-        ms = -1.0
-    if not ms > 0 or ms == float("inf"):
+    ms = (
+        float(raw) if MILLISECONDS.fullmatch(raw) else -1.0
+    )  # float() also takes "1_0", "inf" and non-ASCII digits
+    if not 0 < ms < float("inf"):
         raise invalid("X-Timeout-Ms", f"must be a positive number of milliseconds, got {raw!r}")
     return ms / 1000
 
@@ -70,6 +71,26 @@ def create_app(engine: Engine) -> Gate:
         call: Call = request.state.call
         call.route = route_of(request.scope)
         return error_response(call.fail(exc))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def no_route(request: Request, exc: StarletteHTTPException) -> Response:
+        """Starlette's own refusals (no such route, a method the route does not take) in the error
+        body of every other answer, which is also what inference-protocol clients decode."""
+        call: Call = request.state.call
+        call.route = route_of(request.scope)
+        path, method = request.url.path, request.method
+        if exc.status_code == 405:
+            allowed = (exc.headers or {}).get("Allow", "")
+            err = ServeError(
+                "method_not_allowed",
+                f"method: {method} is not allowed on {path}; allowed: {allowed}",
+                "method",
+            )
+        else:
+            err = ServeError("not_found", f"path: no route {describe(path)} here (the routes: /docs)", "path")
+        response = error_response(call.fail(err))
+        response.headers.update(exc.headers or {})
+        return response
 
     @app.post(
         "/v1/poses",
@@ -161,7 +182,8 @@ class Gate:
             await send(message)
 
         try:
-            if not self.is_open(scope["path"]) and not self.core.authorised(headers.get("authorization")):
+            given = headers.getlist("authorization")
+            if not self.is_open(scope["path"]) and not self.core.authorised(given):
                 raise unauthenticated()
             await self.app(scope, receive, send_with_id)
         except Exception as exc:

@@ -8,7 +8,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from pepnet.server.batcher import Result
+from pepnet.server.model import Result
 
 UINT64_MAX = 2**64 - 1  # seq is a uint64 on the wire
 
@@ -21,8 +21,15 @@ class WindowJSON(BaseModel):
     t: list[int] = Field(description="timestamps, integer microseconds, non-decreasing")
     x: list[int] = Field(description="pixel columns, 0 <= x < sensor width")
     y: list[int] = Field(description="pixel rows, 0 <= y < sensor height")
-    p: list[int] | None = Field(None, description="polarities 0/1 (optional: the model does not use them)")
-    seq: int | None = Field(None, ge=0, le=UINT64_MAX, description="your sequence number, echoed in the pose")
+    p: list[int] | None = Field(
+        None, description="polarities 0/1, as many as t (optional: the model does not use them)"
+    )
+    seq: int | None = Field(
+        None,
+        ge=0,
+        le=UINT64_MAX,
+        description="your sequence number, echoed in the pose: a JSON integer (1.0 is refused)",
+    )
 
 
 class PoseRequestJSON(BaseModel):
@@ -85,30 +92,55 @@ class ErrorJSON(BaseModel):
     field: str | None = Field(description="the offending field, when there is one")
 
 
+class InputParameters(BaseModel):
+    """An input's parameters; other ones are allowed (the protocol's parameters are open)."""
+
+    model_config = ConfigDict(extra="allow", strict=True)
+
+    binary_data_size: int | None = Field(
+        None, ge=0, description="bytes of this tensor after the JSON header (binary tensor extension)"
+    )
+
+
 class TensorIn(BaseModel):
-    model_config = ConfigDict(extra="allow")
+    """An input tensor, typed as the protocol says: `shape` integers, `data` numbers (flat in
+    row-major order, or nested), never strings or booleans for FP32."""
+
+    model_config = ConfigDict(extra="allow", strict=True)
 
     name: str
     datatype: str
     shape: list[int]
-    parameters: dict[str, Any] = Field(default_factory=dict)
-    data: Any = None
+    parameters: InputParameters = Field(default_factory=InputParameters)
+    data: list[Any] | None = None
+
+
+class OutputParameters(BaseModel):
+    model_config = ConfigDict(extra="allow", strict=True)
+
+    binary_data: bool | None = Field(None, description="this output as binary tensor data")
 
 
 class OutputWanted(BaseModel):
-    model_config = ConfigDict(extra="allow")
+    model_config = ConfigDict(extra="allow", strict=True)
 
     name: str
-    parameters: dict[str, Any] = Field(default_factory=dict)
+    parameters: OutputParameters = Field(default_factory=OutputParameters)
+
+
+class RequestParameters(BaseModel):
+    model_config = ConfigDict(extra="allow", strict=True)
+
+    binary_data_output: bool | None = Field(None, description="every output as binary tensor data")
 
 
 class InferRequest(BaseModel):
     """The Open Inference Protocol's inference request (the binary tensor extension appends raw
     tensor bytes after this JSON header)."""
 
-    model_config = ConfigDict(extra="allow")
+    model_config = ConfigDict(extra="allow", strict=True)
 
     id: str | None = None
-    parameters: dict[str, Any] = Field(default_factory=dict)
-    inputs: list[TensorIn]
+    parameters: RequestParameters = Field(default_factory=RequestParameters)
+    inputs: list[TensorIn] = Field(min_length=1, max_length=1)
     outputs: list[OutputWanted] | None = None

@@ -9,6 +9,7 @@ JSON, protobuf and the Open Inference Protocol's tensors.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -16,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import ValidationError
 
+from pepnet.export.metadata import INPUT
 from pepnet.server.core import ServeError, invalid
 from pepnet.server.schemas import Envelope, WindowJSON
 
@@ -88,68 +90,67 @@ def check_window(arrays: dict[str, np.ndarray], seq: int, limits: Limits, where:
 # --- JSON windows -------------------------------------------------------------------------
 
 
-def _describe(value: Any) -> str:
+def describe(value: Any) -> str:
+    """A client's value, short enough for an error message."""
     if isinstance(value, float) and not math.isfinite(value):
         return f"{value} (NaN and infinities are not numbers JSON allows here)"
+    if isinstance(value, int) and value.bit_length() > 128:  # JSON integers have any length
+        return f"an integer of {value.bit_length()} bits"
     text = repr(value)
     return text if len(text) <= 40 else text[:40] + "..."
 
 
-def _validation_error(err: ValidationError, where: str) -> ServeError:
+def validation_error(err: ValidationError, where: str = "") -> ServeError:
+    """pydantic's first error as ours: `windows[0].t[3]: input should be a valid integer, got 1.5`
+    (where: the prefix of the validated object's fields, e.g. 'windows[0].')."""
     first = err.errors()[0]
-    loc = where + "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in first["loc"]).lstrip(".")
+    path = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in first["loc"])
+    loc = (where.rstrip(".") + path).lstrip(".") or "body"
     rule = first["msg"][0].lower() + first["msg"][1:]
-    got = f", got {_describe(first['input'])}" if first["type"] not in ("missing", "extra_forbidden") else ""
-    return invalid(loc or "body", f"{rule}{got}")
+    got = f", got {describe(first['input'])}" if first["type"] not in ("missing", "extra_forbidden") else ""
+    return invalid(loc, f"{rule}{got}")
+
+
+INT64 = np.iinfo(np.int64)
 
 
 def _int_array(values: list[int], field: str) -> np.ndarray:
     try:
         return np.asarray(values, dtype=np.int64)
-    except OverflowError:
-        raise invalid(field, "values must fit in a 64-bit integer") from None
+    except OverflowError:  # JSON integers are exact (the parser keeps big ones as they were sent)
+        i, v = next((i, v) for i, v in enumerate(values) if not INT64.min <= v <= INT64.max)
+        raise invalid(
+            field, f"integer out of range: must fit in 64 bits (int64), got {describe(v)} at index {i}"
+        ) from None
 
 
 def windows_from_json(body: Any, limits: Limits) -> tuple[list[Window], str | None]:
     """A parsed JSON body (one window, {"windows": [...]}, or [...]) -> the windows and the model name."""
     model = None
     if isinstance(body, dict) and "windows" in body:
-        # the envelope first, then window by window: each validation is one call that holds the
-        # GIL, and the loop gets its turn between windows (big bodies are parsed in a thread)
         try:
             envelope = Envelope.model_validate(body)
         except ValidationError as err:
-            raise _validation_error(err, "") from None
-        check_count(len(envelope.windows), limits, "windows")
-        items = []
-        for i, w in enumerate(envelope.windows):
-            try:
-                items.append(WindowJSON.model_validate(w))
-            except ValidationError as err:
-                raise _validation_error(err, f"windows[{i}].") from None
-        prefix, model = "windows", envelope.model
-    elif isinstance(body, list):
-        try:
-            items = [WindowJSON.model_validate(w) for w in body]
-        except ValidationError as err:
-            raise invalid(
-                "body", f"every element of a JSON array must be a window ({err.errors()[0]['msg']})"
-            ) from None
-        prefix = ""
+            raise validation_error(err) from None
+        raw, model, several = envelope.windows, envelope.model, True
+    elif isinstance(body, list):  # a bare list of windows reads as the envelope's `windows`
+        raw, several = body, True
     elif isinstance(body, dict):
-        try:
-            items = [WindowJSON.model_validate(body)]
-        except ValidationError as err:
-            raise _validation_error(err, "") from None
-        prefix = None
+        raw, several = [body], False
     else:
         raise invalid(
             "body", f"must be a window object, {{'windows': [...]}} or a list, got {type(body).__name__}"
         )
-    check_count(len(items), limits, "windows" if prefix is not None else "body")
+    check_count(len(raw), limits, "windows" if several else "body")
+    # window by window: each validation is one call that holds the GIL, and the loop gets its turn
+    # between windows (big bodies are parsed in a parser process)
     windows = []
-    for i, w in enumerate(items):
-        where = "" if prefix is None else f"{prefix}[{i}]."
+    for i, item in enumerate(raw):
+        where = f"windows[{i}]." if several else ""
+        try:
+            w = WindowJSON.model_validate(item)
+        except ValidationError as err:
+            raise validation_error(err, where) from None
         given = {"t": w.t, "x": w.x, "y": w.y, "p": w.p}
         arrays = {name: _int_array(v, where + name) for name, v in given.items() if v is not None}
         windows.append(check_window(arrays, i if w.seq is None else w.seq, limits, where))
@@ -164,6 +165,30 @@ def check_count(count: int, limits: Limits, field: str = "windows") -> None:
 
 
 # --- Open Inference Protocol tensors (already the model input) -----------------------------
+
+
+def tensor_events(
+    names: list[str],
+    datatype: str,
+    shape: list[int],
+    limits: Limits,
+    values: Callable[[int], npt.NDArray[np.float32]],
+) -> npt.NDArray[np.float32]:
+    """The events [B, N, 3] of an inference-protocol request, by the same rules on every door
+    (REST JSON and binary, KServe gRPC raw and typed): one input `events`, FP32 [B, N, 3] within the
+    limits. `values(count)` reads the door's encoding of the tensor's `count` numbers (flat, FP32)."""
+    if names != [INPUT]:
+        raise invalid("inputs", f"must be exactly one tensor named {INPUT!r}, got {names}")
+    where = f"inputs[{INPUT}]"
+    if datatype != "FP32":
+        raise invalid(f"{where}.datatype", f"must be FP32, got {datatype!r}")
+    n = limits.num_points
+    if len(shape) != 3 or shape[1:] != [n, 3] or shape[0] < 0:
+        raise invalid(f"{where}.shape", f"must be [B, {n}, 3], got {shape}")
+    check_count(shape[0], limits, f"{where}.shape[0]")
+    events = values(math.prod(shape)).reshape(shape)
+    check_points(events, limits)
+    return np.ascontiguousarray(events, dtype=np.float32)
 
 
 def check_points(events: npt.NDArray[np.float32], limits: Limits) -> None:
@@ -185,5 +210,5 @@ def check_points(events: npt.NDArray[np.float32], limits: Limits) -> None:
 def require_model(name: str | None, served: str) -> None:
     if name and name != served:
         raise ServeError(
-            "unknown_model", f"model: no model {_describe(name)} here; this server serves {served!r}", "model"
+            "unknown_model", f"model: no model {describe(name)} here; this server serves {served!r}", "model"
         )

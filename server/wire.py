@@ -10,8 +10,8 @@ import numpy as np
 import numpy.typing as npt
 from google.protobuf.message import DecodeError
 
-from pepnet.server.batcher import Result
 from pepnet.server.core import ServeError, invalid
+from pepnet.server.model import Result
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 from pepnet.server.validation import Limits, Window, check_count, check_window
 

@@ -207,6 +207,13 @@ def test_message_over_the_limit_is_refused_clearly(stub):
     with pytest.raises(grpc.RpcError) as err:
         stub.Predict(pb.PredictRequest(windows=[window_message(big)]))
     assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert dict(err.value.trailing_metadata())["pepnet-reason"] == "too_large"
+    assert "390024 bytes is over the limit of 262144 bytes" in err.value.details()
+    huge = {k: np.resize(v, 60_000) for k, v in W.items()}  # over twice the limit: grpc's own refusal
+    huge["t"] = np.sort(huge["t"])
+    with pytest.raises(grpc.RpcError) as err:
+        stub.Predict(pb.PredictRequest(windows=[window_message(huge)]))
+    assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     assert "larger than max" in err.value.details()
 
 

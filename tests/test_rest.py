@@ -269,7 +269,7 @@ def test_body_over_the_limit_and_unknown_media_type(client):
             "data",
             "holds 1",
         ),
-        ({"inputs": "nope"}, "inputs", "valid array"),
+        ({"inputs": "nope"}, "inputs", "valid list"),
     ],
 )
 def test_bad_v2_infer_is_a_clear_4xx(client, request_json, field, rule):

@@ -193,12 +193,15 @@ def test_each_window_rule_names_its_field(changes, message):
             {"windows": [{"t": [0] * 5, "x": [0] * 5, "y": [0] * 5}] * 3},
             "windows: a request may carry at most 2 windows, got 3",
         ),
-        ({"t": [2**64] * 5, "x": [0] * 5, "y": [0] * 5}, "t: values must fit in a 64-bit integer"),
+        (
+            {"t": [2**64] * 5, "x": [0] * 5, "y": [0] * 5},
+            "t: integer out of range: must fit in 64 bits (int64), got 18446744073709551616 at index 0",
+        ),
         (
             {"t": [0] * 5, "x": [0] * 5, "y": [0] * 5, "seq": 2**64},
             "seq: input should be less than or equal to",
         ),
-        ([1, 2], "body: every element of a JSON array must be a window"),
+        ([1, 2], "windows[0]: input should be a valid dictionary"),
         ("a window", "body: must be a window object"),
     ],
 )
