@@ -412,6 +412,9 @@ def image_wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_the_build_context_makes_a_wheel_with_the_server_and_the_bundled_model(image_wheel):
     names = set(zipfile.ZipFile(image_wheel).namelist())
+    # one distribution: the top-level folders are sub-packages of pepnet, never packages of their own
+    assert not [n for n in names if n.split("/")[0] in {"model", "export", "server", "tests"}]
+    assert "pepnet/model/pepnet.py" in names and "pepnet/events.py" in names
     for name in ("pepnet/assets/pepnet-tiny.onnx", "pepnet/server/runner.py", "pepnet/cli.py",
                  "pepnet/server/proto_gen/pose_service_pb2.py", "pepnet/model/config.py"):  # fmt: skip
         assert name in names

@@ -1,27 +1,10 @@
-"""Packaging: one distribution `pepnet`; the top-level folders are its sub-packages only."""
+"""Packaging: one distribution `pepnet`; the top-level folders are its sub-packages only (the wheel's
+layout: tests/test_deploy.py, which builds it from the images' build context)."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
-import zipfile
-from pathlib import Path
-
-ROOT = Path(__file__).parent.parent
-
-
-def test_wheel_maps_folders_into_pepnet(tmp_path):
-    pip_wheel = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q"]
-    subprocess.run(
-        [*pip_wheel, "-w", tmp_path, ROOT],
-        check=True,
-        cwd=tmp_path,
-    )
-    (wheel,) = tmp_path.glob("pepnet-*.whl")
-    names = zipfile.ZipFile(wheel).namelist()
-    assert "pepnet/model/pepnet.py" in names
-    assert "pepnet/events.py" in names
-    assert not [n for n in names if n.split("/")[0] in {"model", "export", "server", "tests"}]
 
 
 def test_no_bare_top_level_packages(tmp_path):
