@@ -27,10 +27,13 @@ def test_mypy_sees_through_the_folder_to_package_mapping(tmp_path):
     subprocess.run(["make", "-s", "mypy-tree"], cwd=ROOT, check=True)
     snippet = tmp_path / "snippet.py"
     snippet.write_text(SNIPPET)
+    # `make typecheck`'s search path and options, so that its cache answers for pepnet: only the
+    # snippet is checked again
+    tree = ROOT / ".mypy_cache" / "pepnet-tree"
     out = subprocess.run(
-        [sys.executable, "-m", "mypy", "--follow-imports=silent", str(snippet)],
+        [sys.executable, "-m", "mypy", str(snippet)],
         cwd=ROOT,
-        env={**os.environ, "MYPYPATH": str(ROOT / ".mypy_cache" / "pepnet-tree")},
+        env={**os.environ, "MYPYPATH": f"{tree}:{ROOT / 'clients' / 'python' / 'src'}"},
         capture_output=True,
         text=True,
         timeout=300,
