@@ -98,7 +98,7 @@ class InputParameters(BaseModel):
     model_config = ConfigDict(extra="allow", strict=True)
 
     binary_data_size: int | None = Field(
-        None, ge=0, description="bytes of this tensor after the JSON header (binary tensor extension)"
+        default=None, ge=0, description="bytes of this tensor after the JSON header (binary tensor extension)"
     )
 
 
@@ -118,7 +118,7 @@ class TensorIn(BaseModel):
 class OutputParameters(BaseModel):
     model_config = ConfigDict(extra="allow", strict=True)
 
-    binary_data: bool | None = Field(None, description="this output as binary tensor data")
+    binary_data: bool | None = Field(default=None, description="this output as binary tensor data")
 
 
 class OutputWanted(BaseModel):
@@ -131,7 +131,7 @@ class OutputWanted(BaseModel):
 class RequestParameters(BaseModel):
     model_config = ConfigDict(extra="allow", strict=True)
 
-    binary_data_output: bool | None = Field(None, description="every output as binary tensor data")
+    binary_data_output: bool | None = Field(default=None, description="every output as binary tensor data")
 
 
 class InferRequest(BaseModel):
