@@ -327,6 +327,7 @@ def serve(
     max_batch: Annotated[int | None, typer.Option(help=_setting("max_batch"))] = None,
     max_queue_delay_us: Annotated[int | None, typer.Option(help=_setting("max_queue_delay_us"))] = None,
     threads: Annotated[int | None, typer.Option(help=_setting("intra_op_threads"))] = None,
+    providers: Annotated[str | None, typer.Option(help=_setting("providers"))] = None,
     log_level: Annotated[str | None, typer.Option(help=_setting("log_level"))] = None,
 ) -> None:
     """Serve poses over REST and gRPC (settings: these flags, PEPNET_* variables, docs/SERVER.md)."""
@@ -347,6 +348,7 @@ def serve(
         "max_batch": max_batch,
         "max_queue_delay_us": max_queue_delay_us,
         "intra_op_threads": threads,
+        "providers": providers,
         "log_level": log_level,
     }
     try:

@@ -57,9 +57,12 @@ def test_a_provider_this_build_lacks_is_refused_naming_the_setting(monkeypatch, 
 def test_pepnet_serve_stops_before_listening_on_a_provider_it_lacks():
     if CUDA in ort.get_available_providers():
         pytest.skip("this onnxruntime build has the CUDA provider")
-    result = CliRunner().invoke(app, ["serve"], env={"PEPNET_PROVIDERS": CUDA})
-    assert result.exit_code == 2
-    assert "providers:" in result.output and "PEPNET_PROVIDERS" in result.output
+    for flags, env in (([], {"PEPNET_PROVIDERS": CUDA}), (["--providers", f"{CUDA},{CPU}"], {})):
+        result = CliRunner().invoke(app, ["serve", *flags], env=env)
+        assert result.exit_code == 2, result.output
+        text = " ".join(result.output.split())  # as the console wrapped it
+        assert "providers: Value error, must be providers this onnxruntime build has" in text
+        assert f"got '{CUDA}' at index 0 (flag --providers or PEPNET_PROVIDERS)" in text
 
 
 @pytest.mark.skipif(CUDA not in ort.get_available_providers(), reason="needs onnxruntime-gpu and a GPU")
