@@ -36,7 +36,14 @@ class ModelMetadata(BaseModel):
     package_version: str
     git_commit: str = "unknown"
     config: dict = Field(default_factory=dict, description="the PEPNetConfig as a dict")
-    scene: str = Field("", description="the one scene (sequence) the weights were trained on, if one")
+    scene: str = Field(
+        "",
+        description="the scene the weights were trained on, if one: the simulator's texture (shapes, poster)"
+        " for simulated paths through one scene, else the one recorded sequence's name",
+    )
+    scene_seed: int | None = Field(
+        None, description="the simulator's scene seed of a simulated scene (`pepnet simulate --scene-seed`)"
+    )
 
     def to_props(self) -> dict[str, str]:
         """As ONNX metadata_props: one `pepnet.<field>` key per field, values JSON-encoded."""

@@ -201,16 +201,21 @@ def metadata(ckpt: Checkpoint, commit: str | None) -> ModelMetadata:
         package_version=pepnet.__version__,
         git_commit=commit if commit is not None else git_commit(),
         config=cfg.to_dict(),
-        scene=scene(ckpt.data_summary),
+        **scene(ckpt.data_summary),
     )
 
 
-def scene(data_summary: dict) -> str:
-    """The sequence a scene-specific model was trained on (the paper's protocol); "" for several."""
+def scene(data_summary: dict) -> dict:
+    """The scene a scene-specific model was trained on: a simulated scene by the simulator's texture
+    and scene seed (any number of paths through it), else the one recorded sequence (the paper's
+    protocol); "" for several sequences of different scenes."""
+    simulated = data_summary.get("scene")
+    if simulated:
+        return {"scene": simulated["texture"], "scene_seed": simulated["scene_seed"]}
     sequences = data_summary.get("sequences", [])
     if len(sequences) != 1:
-        return ""
-    return str(sequences[0]["name"] if isinstance(sequences[0], dict) else sequences[0])
+        return {"scene": ""}
+    return {"scene": str(sequences[0]["name"] if isinstance(sequences[0], dict) else sequences[0])}
 
 
 def export_onnx(

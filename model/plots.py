@@ -97,3 +97,23 @@ def learning_curves(histories: dict[str, list[dict]], path: str | Path, title: s
     axes[0].legend(fontsize="small")
     fig.suptitle(title)
     _save(fig, Path(path))
+
+
+def error_against_distance(
+    distance: np.ndarray, errors: dict[str, np.ndarray], path: str | Path, title: str = "", bins: int = 8
+) -> None:
+    """Median error (m + rad) of each model on held-out windows, against the windows' distance to the
+    nearest training pose (m + rad), in quantile bins; the diagonal is the nearest-pose lookup."""
+    edges = np.quantile(distance, np.linspace(0, 1, bins + 1))
+    which = np.clip(np.searchsorted(edges, distance, side="right") - 1, 0, bins - 1)
+    centres = np.array([np.median(distance[which == b]) for b in range(bins)])
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), layout="constrained")
+    ax.plot(centres, centres, "k--", label="nearest training pose (lookup)")
+    for name, err in errors.items():
+        ax.plot(centres, [np.median(err[which == b]) for b in range(bins)], marker="o", label=name)
+    ax.set_xlabel("distance to the nearest training pose (m + rad)")
+    ax.set_ylabel("median error (m + rad)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    ax.set_title(title)
+    _save(fig, Path(path))

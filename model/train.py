@@ -430,7 +430,22 @@ def _data_summary(cfg: TrainConfig, splits: list[SequenceSplit], sensor) -> dict
         "num_points": cfg.num_points,
         "sensor": list(sensor),
         "sequences": [s.summary() for s in splits],
+        "scene": _common_scene(splits),
     }
+
+
+def _common_scene(splits: list[SequenceSplit]) -> dict | None:
+    """The simulated scene that every training sequence shows (paths through one room): its texture,
+    scene seed and the paths' motions and motion seeds; None for recordings or several scenes."""
+    from pepnet.model.simulator.simulate import recorded_scene
+
+    recorded = [r for s in splits if (r := recorded_scene(s.path)) is not None]
+    scenes = {(r["texture"], r["scene_seed"]) for r in recorded}
+    if len(recorded) != len(splits) or len(scenes) != 1:
+        return None
+    texture, scene_seed = scenes.pop()
+    paths = [{"motion": r["motion"], "motion_seed": r["motion_seed"]} for r in recorded]
+    return {"texture": texture, "scene_seed": scene_seed, "paths": paths}
 
 
 def _resume(path: str, network, optimiser, scheduler, stats: LabelStats) -> tuple[int, float, list]:

@@ -4,7 +4,7 @@ so that `pepnet serve` starts without torch and `pepnet --help` is instant."""
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any
+from typing import Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
@@ -100,9 +100,16 @@ def evaluate(
 def simulate(
     out: Annotated[str, typer.Option(help="Sequence folder to write (IJRR layout).")],
     scene: Annotated[str, typer.Option(help="shapes or poster.")] = "shapes",
-    motion: Annotated[str, typer.Option(help="rotation, translation, 6dof or static.")] = "6dof",
+    motion: Annotated[str, typer.Option(help="rotation, translation, 6dof, survey or static.")] = "6dof",
     duration: Annotated[float, typer.Option(help="Seconds of simulated time.")] = 10.0,
-    seed: Annotated[int, typer.Option(help="Seeds the texture, the motion and the noise.")] = 0,
+    seed: Annotated[int, typer.Option(help="Shorthand: seeds the texture, the motion and the noise.")] = 0,
+    scene_seed: Annotated[int | None, typer.Option(help="Seeds the texture alone (default: --seed).")] = None,
+    motion_seed: Annotated[
+        int | None, typer.Option(help="Seeds the trajectory alone (default: --seed).")
+    ] = None,
+    noise_seed: Annotated[
+        int | None, typer.Option(help="Seeds the event noise alone (default: --seed).")
+    ] = None,
     c_on: Annotated[float, typer.Option(help="Positive contrast threshold (log intensity).")] = 0.25,
     c_off: Annotated[float, typer.Option(help="Negative contrast threshold.")] = 0.25,
     sigma: Annotated[float, typer.Option(help="Per-pixel threshold mismatch (std).")] = 0.03,
@@ -122,6 +129,7 @@ def simulate(
             c_on=c_on, c_off=c_off, sigma=sigma, refractory_us=refractory_us, noise_hz=noise_hz
         )
         options = {"depth": depth, "speedup": speedup, "max_step_px": max_step_px, "distortion": distortion}
+        options |= {"scene_seed": scene_seed, "motion_seed": motion_seed, "noise_seed": noise_seed}
         path = simulate_sequence(
             out, scene, motion, duration, seed, progress=progress, events=model, **options
         )
@@ -136,19 +144,20 @@ def simulate(
 
 @app.command()
 def demo(
-    out: Annotated[str, typer.Option(help="Folder for trajectory.png, poses.txt and demo.json.")] = "demo",
-    scene: Annotated[str, typer.Option(help="shapes or poster (a benchmark scene).")] = "shapes",
-    motion: Annotated[str, typer.Option(help="rotation, translation or 6dof.")] = "6dof",
-    windows: Annotated[int, typer.Option(help="Windows to stream (from the sequence's start).")] = 400,
+    out: Annotated[
+        str, typer.Option(help="Folder for trajectory.png, poses.txt, poses-filtered.txt and demo.json.")
+    ] = "demo",
+    windows: Annotated[int, typer.Option(help="Windows to stream (from the path's start).")] = 400,
+    model: Annotated[str | None, typer.Option(help="A model file (default: the bundled one).")] = None,
 ) -> None:
-    """Serve the bundled model, stream a simulated sequence through the Python SDK over gRPC, print the
-    median errors and poses/s, and plot predicted against true trajectory (pepnet/demo.py)."""
+    """Serve the bundled model, stream a path through its scene that it never saw through the Python
+    SDK over gRPC, print the raw and filtered median errors and poses/s, and plot them (pepnet/demo.py)."""
     from pathlib import Path
 
-    from pepnet.demo import run
+    from pepnet.demo import MODEL, run
 
     try:
-        run(Path(out), scene=scene, motion=motion, windows=windows)
+        run(Path(out), windows=windows, model=Path(model) if model else MODEL)
     except (ValueError, RuntimeError) as err:
         raise typer.BadParameter(str(err)) from None
 
@@ -268,6 +277,84 @@ def benchmark_report(
     typer.echo(text)
 
 
+scene_app = typer.Typer(
+    help="The scene benchmark: train on some paths through a scene, score on paths never seen.",
+    no_args_is_help=True,
+)
+benchmark_app.add_typer(scene_app, name="scene")
+
+
+@scene_app.command("build")
+def scene_build(
+    out: Annotated[str, typer.Argument(help="Folder for the scenes' paths.")] = "data/scenes",
+    scene: Annotated[list[str] | None, typer.Option(help="Only these scenes; repeat the flag.")] = None,
+    paths: Annotated[int | None, typer.Option(help="Training paths per scene (default: all 16).")] = None,
+    duration: Annotated[float | None, typer.Option(help="Seconds per path (default 12).")] = None,
+    motion_seed: Annotated[
+        list[int] | None,
+        typer.Option(help="Only the paths of these motion seeds (to build a scene in several processes)."),
+    ] = None,
+) -> None:
+    """Simulate each scene's survey paths: its training paths and its held-out paths."""
+    from pepnet.model import scene_benchmark as sb
+
+    try:
+        seconds = sb.PATH_DURATION_S if duration is None else duration
+        for path in sb.build(out, scene, paths, seconds, only=motion_seed):
+            console.print(str(path))
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+
+
+@scene_app.command("run")
+def scene_run(
+    scenes: Annotated[str, typer.Argument(help="The folder `pepnet benchmark scene build` wrote.")],
+    scene: Annotated[str, typer.Option(help="The scene: shapes or poster.")] = "shapes",
+    models: Annotated[list[str] | None, typer.Option("--model", help="Models to train; repeat.")] = None,
+    paths: Annotated[int, typer.Option(help="K: training paths.")] = 16,
+    windows_per_path: Annotated[
+        int, typer.Option(help="Pose windows per training path, evenly spaced (0: all, 200 Hz).")
+    ] = 400,
+    epochs: Annotated[int, typer.Option()] = 10,
+    seeds: Annotated[list[int] | None, typer.Option("--seed", help="Init seeds (spread); repeat.")] = None,
+    jitter: Annotated[float, typer.Option(help="Noise std on the training points (augmentation).")] = 0.0,
+    sampling: Annotated[str, typer.Option(help="fixed, or random (N of N + 1 each epoch).")] = "fixed",
+    out: Annotated[str, typer.Option(help="Run folder: <scene>/<run>/.")] = "runs/scenes",
+    threads: Annotated[int | None, typer.Option(help="Torch threads.")] = None,
+) -> None:
+    """Train each model on the first K paths, score it and the references on the held-out paths."""
+    from pepnet.model import scene_benchmark as sb
+
+    try:
+        sb.references(scenes, out, scene, paths)
+        for model in models or ["pepnet-tiny"]:
+            for seed in seeds or [0]:
+                spec = sb.RunSpec(model, paths, windows_per_path or None, epochs, seed, jitter, sampling)
+                sb.run(scenes, out, scene, spec, threads)
+        typer.echo(sb.markdown({scene: sb.report(out)[scene]}))
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+
+
+@scene_app.command("report")
+def scene_report(
+    out: Annotated[
+        str, typer.Argument(help="The run folder of `pepnet benchmark scene run`.")
+    ] = "runs/scenes",
+    plots: Annotated[str | None, typer.Option(help="Write error-against-distance plots here.")] = None,
+) -> None:
+    """The held-out and interpolation medians of every finished run and reference, per scene."""
+    from pepnet.model import scene_benchmark as sb
+
+    table = sb.report(out)
+    if not table:
+        raise typer.BadParameter(f"out: no finished runs under {out}")
+    typer.echo(sb.markdown(table))
+    if plots:
+        for path in sb.plot_distance(out, plots):
+            console.print(str(path))
+
+
 @app.command("export")
 def export_model(
     checkpoint: Annotated[str, typer.Option(help="A checkpoint written by `pepnet train`.")],
@@ -356,7 +443,19 @@ def serve(
     except ValidationError as err:
         first = err.errors()[0]
         field = ".".join(map(str, first["loc"])) or "settings"
-        hint = f"flag --{field.replace('_', '-')} or PEPNET_{field.upper()}"
-        console.print(f"[red]error:[/red] {field}: {first['msg']} ({hint})")
-        raise typer.Exit(2) from None
+        hint = f" (flag --{field.replace('_', '-')} or PEPNET_{field.upper()})" if first["loc"] else ""
+        message = first["msg"].removeprefix("Value error, ")
+        _cannot_serve(f"{field}: {message}{hint}" if first["loc"] else message)
     raise typer.Exit(run_server(settings))
+
+
+def _cannot_serve(error: str) -> NoReturn:
+    """A setting that cannot serve: the server's one JSON log line `cannot serve` (stderr), exit 2."""
+    import logging
+
+    from pepnet.server import logs
+    from pepnet.server.runner import EXIT_CONFIG
+
+    logs.configure("info")
+    logging.getLogger("pepnet.server").error("cannot serve", extra={"error": error})
+    raise typer.Exit(EXIT_CONFIG)

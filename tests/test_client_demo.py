@@ -1,5 +1,6 @@
 """`pepnet demo` end to end on a short stretch: the bundled model served by `pepnet serve`, the
-benchmark's simulated events streamed through the Python SDK, errors against ground truth, the PNG."""
+events of a path it never saw streamed through the Python SDK, raw and filtered errors against
+ground truth, the PNG."""
 
 from __future__ import annotations
 
@@ -11,13 +12,23 @@ from pepnet.demo import run
 
 
 def test_demo_streams_scores_and_plots(tmp_path, capsys):
+    from pepnet.demo import MODEL
+    from pepnet.export.metadata import read_metadata
+
     result = run(tmp_path, windows=24)
     assert result["windows"] == 24 and result["poses_per_s"] > 0
-    assert 0 < result["median_translation_m"] < 1 and 0 < result["median_rotation_deg"] < 90
+    for kind in ("raw", "filtered"):
+        assert 0 < result[kind]["median_translation_m"] < 1 and 0 < result[kind]["median_rotation_deg"] < 90
+    # the path is in the model's scene and is not one it was trained on
+    metadata = read_metadata(MODEL)
+    assert (result["scene"], result["scene_seed"]) == (metadata.scene, metadata.scene_seed)
+    assert result["motion_seed"] not in {p["motion_seed"] for p in metadata.training_data["scene"]["paths"]}
     png = (tmp_path / "trajectory.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     assert json.loads((tmp_path / "demo.json").read_text()) == result
-    lines = (tmp_path / "poses.txt").read_text().splitlines()
-    assert len(lines) == 1 + 24
+    raw = (tmp_path / "poses.txt").read_text().splitlines()
+    filtered = (tmp_path / "poses-filtered.txt").read_text().splitlines()
+    assert len(raw) == len(filtered) == 1 + 24
+    assert raw[1] == filtered[1] and raw[5] != filtered[5]  # the filter starts at the first pose
     out = capsys.readouterr().out
-    assert "median error" in out and "poses/s over gRPC" in out
+    assert "never saw" in out and "filtered" in out and "poses/s over gRPC" in out

@@ -33,15 +33,23 @@ GROUNDTRUTH_HZ = 200
 @dataclass(frozen=True)
 class SimulationConfig:
     scene: str = "shapes"  # "shapes" or "poster"
-    motion: str = "6dof"  # "rotation", "translation", "6dof" or "static"
+    motion: str = "6dof"  # "rotation", "translation", "6dof", "survey" or "static"
     duration_s: float = 10.0
-    seed: int = 0
+    seed: int = 0  # the shorthand: seeds whichever of the three below is None
+    scene_seed: int | None = None  # the texture (and so the scene's geometry)
+    motion_seed: int | None = None  # the trajectory
+    noise_seed: int | None = None  # the event model's draws (threshold mismatch, background activity)
     depth: float = 1.2  # metres from the camera's rest position to the plane
     speedup: float = 3.0  # how much faster the motion is at the end than at the start
     max_step_px: float = 1.0  # largest image motion between two rendered samples
     max_dt_us: float = 5000.0  # longest step (a still camera)
     distortion: bool = True  # the DAVIS 240C's lens distortion (calib.txt then carries it)
     events: EventModel = field(default_factory=EventModel)
+
+    def seeds(self) -> tuple[int, int, int]:
+        """The scene's, the motion's and the noise's seeds."""
+        pick = (self.scene_seed, self.motion_seed, self.noise_seed)
+        return tuple(self.seed if s is None else s for s in pick)  # type: ignore[return-value]
 
 
 @dataclass
@@ -61,8 +69,9 @@ class Scene:
         self.config = config
         c = DAVIS240C
         self.calib = c if config.distortion else Calibration(c.fx, c.fy, c.cx, c.cy)
-        self.texture = make_texture(config.scene, config.seed)
-        self.motion = make_motion(config.motion, config.duration_s, config.seed, config.speedup)
+        scene_seed, motion_seed, _ = config.seeds()
+        self.texture = make_texture(config.scene, scene_seed)
+        self.motion = make_motion(config.motion, config.duration_s, motion_seed, config.speedup)
         self.rays = pixel_rays(self.calib, SENSOR)  # [3, P]
         width, height = SENSOR
         grid = np.add.outer(np.arange(0, height, 6) * width, np.arange(0, width, 6)).ravel()
@@ -95,21 +104,23 @@ class Scene:
         return dt
 
 
-def simulate(config: SimulationConfig, progress: bool = True) -> Simulation:
-    """Run the simulator in memory."""
+def simulate(config: SimulationConfig, progress: bool = True, max_events: int | None = None) -> Simulation:
+    """Run the simulator in memory; with max_events, stop once that many events are out (the start
+    of the sequence the full recipe gives: the trajectory depends on the duration, not on the stop)."""
     from tqdm import tqdm
 
     started = time.perf_counter()
     scene = Scene(config)
     end_us = config.duration_s * 1e6
     t = 0.0
-    generator = EventGenerator(config.events, scene.log_image(t), t, np.random.default_rng([config.seed, 1]))
+    noise = np.random.default_rng([config.seeds()[2], 1])
+    generator = EventGenerator(config.events, scene.log_image(t), t, noise)
     width = SENSOR[0]
     chunks: list[Events] = []
     samples = [t]
     total = 0
     with tqdm(total=round(end_us / 1000), unit="ms", disable=not progress, desc="simulating") as bar:
-        while t < end_us:
+        while t < end_us and (max_events is None or total < max_events):
             dt = min(scene.next_step(t), end_us - t)
             t_next = t + dt
             ts, pix, pol = generator.step(scene.log_image(t_next), t_next)
@@ -124,7 +135,8 @@ def simulate(config: SimulationConfig, progress: bool = True) -> Simulation:
         np.zeros(0, np.int64), np.zeros(0, np.uint16), np.zeros(0, np.uint16), np.zeros(0, np.uint8)
     )
     events = Events.concatenate(chunks) if chunks else empty
-    gt_t = np.arange(0, round(end_us) + 1, 1_000_000 // GROUNDTRUTH_HZ, dtype=np.int64)
+    step_us = 1_000_000 // GROUNDTRUTH_HZ
+    gt_t = np.arange(0, round(t) + (step_us if t < end_us else 1), step_us, dtype=np.int64)
     rotation, centre = scene.motion.pose(gt_t * 1e-6)
     from scipy.spatial.transform import Rotation
 
@@ -151,6 +163,24 @@ def write_sequence(sim: Simulation, out_dir: str | Path) -> Path:
     return out
 
 
+def recorded_scene(sequence_dir: str | Path) -> dict | None:
+    """What a simulated sequence shows, by the simulator's own names (from its simulation.json):
+    {"texture", "scene_seed", "motion", "motion_seed"}; None for a recording."""
+    path = Path(sequence_dir) / "simulation.json"
+    if not path.is_file():
+        return None
+    config = SimulationConfig(
+        **{k: v for k, v in json.loads(path.read_text())["config"].items() if k != "events"}
+    )
+    scene_seed, motion_seed, _ = config.seeds()
+    return {
+        "texture": config.scene,
+        "scene_seed": scene_seed,
+        "motion": config.motion,
+        "motion_seed": motion_seed,
+    }
+
+
 def simulate_sequence(
     out_dir: str | Path,
     scene: str = "shapes",
@@ -164,7 +194,7 @@ def simulate_sequence(
 ) -> Path:
     """Simulate one sequence and write it in the IJRR layout to out_dir; returns out_dir.
 
-    options: the other fields of SimulationConfig (depth, speedup, max_step_px, distortion, ...).
+    options: the other fields of SimulationConfig (scene_seed, motion_seed, noise_seed, depth, speedup, ...).
     """
     config = replace(
         SimulationConfig(), scene=scene, motion=motion, duration_s=duration_s, seed=seed, **options
