@@ -59,7 +59,7 @@ export class TrajectoryView {
     const hi = [0, 1, 2].map((i) => Math.max(...all.map((p) => p[i])));
     const centre = all.length ? lo.map((v, i) => (v + hi[i]) / 2) : [0, 0, 0];
     const radius = Math.max(0.05, ...all.map((p) => Math.hypot(p[0] - centre[0], p[1] - centre[1], p[2] - centre[2])));
-    this.radius = radius;
+    [this.centre, this.radius] = [centre, radius];
     const [cy, sy, cp, sp] = [Math.cos(this.yaw), Math.sin(this.yaw), Math.cos(this.pitch), Math.sin(this.pitch)];
     const eye = 4 * radius; // the eye's distance from the centre
     const scale = ((0.42 * Math.min(W, H)) / radius) * this.zoom;
@@ -92,8 +92,8 @@ export class TrajectoryView {
       points.map(project).forEach(([x, y], i) => (i ? g.lineTo(x, y) : g.moveTo(x, y)));
       g.stroke();
     };
-    // World axes at the path's start, a third of the view's radius long.
-    const o = this.paths.pred[0] ?? this.paths.truth[0] ?? [0, 0, 0];
+    // World axes through the centre of the view, a third of its radius long.
+    const o = this.centre;
     COLOURS.axes.forEach((colour, i) => {
       const end = [...o];
       end[i] += r / 3;
@@ -103,7 +103,6 @@ export class TrajectoryView {
       g.font = `${11 * dpr}px sans-serif`;
       g.fillText("xyz"[i], x + 3 * dpr, y);
     });
-    line(this.paths.truth, COLOURS.truth);
     g.lineWidth = 2.5 * dpr;
     line(this.paths.pred, COLOURS.pred);
     g.fillStyle = COLOURS.pred;
@@ -111,7 +110,9 @@ export class TrajectoryView {
       const [x, y] = project(p);
       g.fillRect(x - 1.5 * dpr, y - 1.5 * dpr, 3 * dpr, 3 * dpr);
     }
-    if (this.camera) this.frustum(g, project, 0.15 * r, dpr);
+    g.lineWidth = 2 * dpr;
+    line(this.paths.truth, COLOURS.truth); // on top: the thinner line stays visible
+    if (this.camera) this.frustum(g, project, 0.25 * r, dpr);
   }
 
   /** The camera at the last pose: its centre, the image rectangle ahead of it, a mark at the top. */
