@@ -441,8 +441,27 @@ def test_the_server_image_installs_only_the_serve_extra():
     args = instructions(DOCKERFILES["train"], "ARG")
     assert "TORCH=cpu" in args and "TORCH_INDEX_URL=https://download.pytorch.org/whl/${TORCH}" in args
     assert {"PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL"} <= set(args)
-    assert '${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch' in train
+    assert '${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} "torch==${TORCH_VERSION}"' in train
     assert "download.pytorch.org" not in train
+
+
+def test_the_training_image_installs_its_dependencies_before_the_sources():
+    """A code change must not download torch again: the dependencies come from pyproject.toml alone,
+    in a layer before the first source COPY, with pip's cache on a build cache mount; torch is pinned
+    to a release that `[train]` accepts."""
+    steps = [(i["instruction"], i["value"]) for i in DockerfileParser(str(DOCKERFILES["train"])).structure]
+    (deps,) = [n for n, (kind, value) in enumerate(steps) if kind == "RUN" and "torch==" in value]
+    first_source = steps.index(("COPY", "pepnet/ pepnet/"))
+    assert [v for k, v in steps[:deps] if k == "COPY"] == ["pyproject.toml ./"] and deps < first_source
+    assert steps[deps][1].startswith("--mount=type=cache,target=/root/.cache/pip ")
+    (pin,) = [
+        a.split("=", 1)[1]
+        for a in instructions(DOCKERFILES["train"], "ARG")
+        if a.startswith("TORCH_VERSION=")
+    ]
+    train = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["train"]
+    (torch,) = [Requirement(r) for r in train if canonicalize_name(Requirement(r).name) == "torch"]
+    assert torch.specifier.contains(pin), (pin, str(torch.specifier))
 
 
 def closure(extra: str) -> set[str]:
