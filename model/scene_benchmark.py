@@ -244,6 +244,31 @@ def jitter(pred: np.ndarray, labels: WindowLabels) -> dict[str, float]:
     }
 
 
+def smoothed(pred: np.ndarray, labels: WindowLabels, **params: float) -> np.ndarray:
+    """The predictions [W, 6] after the SDKs' pose filter (pepnet/filter.py) run over them in stream
+    order, timed by each window's last event as a client's poses are."""
+    from scipy.spatial.transform import Rotation
+
+    from pepnet.filter import smooth
+
+    translation, quaternion = smooth(labels.t_end, pred[:, :3], euler_to_quaternion(pred[:, 3:]), **params)
+    euler = np.unwrap(Rotation.from_quat(quaternion).as_euler("xyz"), axis=0)
+    return np.concatenate([translation, euler], axis=1)
+
+
+def score_filter(result: dict, run_dir: str | Path, **params: float) -> dict:
+    """A finished run's held-out medians and jitter with the pose filter (params: PoseFilter's)."""
+    preds = np.load(Path(run_dir) / "held_out.npz")
+    names = list(result["held_out"])
+    held = held_out_windows([Path(result["held_out_paths"][n]) for n in names], 1024)
+    per_path, jitters = {}, {}
+    for h in held:
+        pred = smoothed(preds[h.name], h.labels, **params)
+        per_path[h.name] = errors_of(pred, h.labels).summary()
+        jitters[h.name] = jitter(pred, h.labels)
+    return {"params": params, "held_out": per_path, "mean": mean_of_medians(per_path), "jitter": jitters}
+
+
 def run(root: str | Path, out: str | Path, scene: str, spec: RunSpec, threads: int | None = None) -> dict:
     """Train spec's model on the scene's first K paths (resumable) and score it on the held-out paths:
     OUT/<scene>/<spec.name>/ holds the checkpoints, history.json and scene.json (the scores)."""
@@ -335,42 +360,52 @@ def references(root: str | Path, out: str | Path, scene: str, paths: int) -> dic
 
 
 def report(out: str | Path) -> dict[str, dict[str, dict]]:
-    """Every finished run and reference under OUT: {scene: {run name: scene.json}}."""
+    """Every finished run and reference under OUT: {scene: {run name: scene.json}}; a network's run
+    also gets its scores with the pose filter at its defaults (computed once, kept in scene.json)."""
     table: dict[str, dict[str, dict]] = {}
     for path in sorted(Path(out).glob("*/*/scene.json")):
         result = json.loads(path.read_text())
+        if "filtered" not in result and (path.parent / "held_out.npz").is_file():
+            result["filtered"] = score_filter(result, path.parent)
+            write_bytes_atomic(path, json.dumps(result, indent=2).encode())
         table.setdefault(result["scene"], {})[result["run"]] = result
     return table
 
 
 def markdown(table: dict[str, dict[str, dict]]) -> str:
-    """Per scene: each run's held-out medians (mean over the held-out paths), its interpolation
-    medians (test windows of its own training paths) and its jitter ratio."""
+    """Per scene: each run's held-out medians (mean over the held-out paths) raw and with the pose
+    filter, its interpolation medians (test windows of its own training paths) and its jitter (the
+    median window-to-window change against the true motion's), raw and filtered."""
+
+    def pair(medians: dict | None, digits: int = 3) -> str:
+        if not medians:
+            return ""
+        return f"{medians['median_translation_m']:.{digits}f} / {medians['median_rotation_deg']:.2f}"
+
+    def ratios(jitters: dict | None) -> str:
+        if not jitters:
+            return ""
+        m = np.median([j["ratio_m"] for j in jitters.values()])
+        d = np.median([j["ratio_deg"] for j in jitters.values()])
+        return f"{m:.1f} / {d:.1f}"
+
     lines = []
     for scene, runs in sorted(table.items()):
         lines += [
-            f"**{scene}** (held-out paths: {', '.join(next(iter(runs.values()))['held_out'])})",
+            f"**{scene}** (held-out paths: {', '.join(next(iter(runs.values()))['held_out'])}; m / deg)",
             "",
-            "| run | held-out (m) | held-out (deg) | interpolation (m) | interpolation (deg) "
-            "| jitter (x true motion, m / deg) |",
+            "| run | held-out | held-out, filtered | interpolation | jitter (x true) | jitter, filtered |",
             "| --- | ---: | ---: | ---: | ---: | ---: |",
         ]
         for name, r in sorted(runs.items(), key=lambda kv: kv[1]["mean"]["median_translation_m"]):
-            held = r["mean"]
-            interp = r.get("interpolation")
-            cells = [f"{held['median_translation_m']:.4f}", f"{held['median_rotation_deg']:.2f}"]
-            cells += (
-                [f"{interp['median_translation_m']:.4f}", f"{interp['median_rotation_deg']:.2f}"]
-                if interp
-                else ["", ""]
-            )
-            if "jitter" in r:
-                ratios = [(j["ratio_m"], j["ratio_deg"]) for j in r["jitter"].values()]
-                cells.append(
-                    f"{np.median([m for m, _ in ratios]):.1f} / {np.median([d for _, d in ratios]):.1f}"
-                )
-            else:
-                cells.append("")
+            filtered = r.get("filtered") or {}
+            cells = [
+                pair(r["mean"]),
+                pair(filtered.get("mean")),
+                pair(r.get("interpolation")),
+                ratios(r.get("jitter")),
+                ratios(filtered.get("jitter")),
+            ]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)

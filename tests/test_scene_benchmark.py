@@ -188,6 +188,13 @@ def test_the_scene_benchmark_end_to_end(tmp_path):
     for row in ("pepnet-tiny-k2-w16-e1-seed0", "constant-k2", "nearest-pose-k2"):
         assert f"| {row} |" in report.output
     assert (tmp_path / "plots" / "distance_shapes_k2.png").stat().st_size > 10_000
+    # the report scored the run with the SDKs' pose filter too: the same windows, far less jitter
+    run = json.loads((out / "shapes" / "pepnet-tiny-k2-w16-e1-seed0" / "scene.json").read_text())
+    for name, raw in run["jitter"].items():
+        smooth = run["filtered"]["jitter"][name]
+        assert smooth["true_step_m"] == raw["true_step_m"]
+        assert smooth["step_m"] < 0.5 * raw["step_m"] and smooth["step_deg"] < 0.5 * raw["step_deg"]
+        assert run["filtered"]["held_out"][name]["windows"] == run["held_out"][name]["windows"]
 
     bad = runner.invoke(app, ["benchmark", "scene", "run", str(scenes), "--paths", "17", "--out", str(out)])
     assert bad.exit_code == 2 and "paths" in bad.output
