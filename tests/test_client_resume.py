@@ -199,6 +199,7 @@ def test_latest_policy_drops_stale_windows_and_counts_them(server):
         seqs = [a.seq for a in session if isinstance(a, Pose)]
     stats = session.stats
     assert stats.dropped > 0 and len(seqs) + stats.dropped == total
+    assert stats.pulled == total  # every window taken from the caller, dropped ones too
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     assert seqs[-1] == total - 1  # the newest window is never dropped
 
@@ -209,12 +210,14 @@ def test_windows_given_up_after_their_deadline_are_reported_by_seq():
     with PoseClient(grpc_target=gone.target) as client:
         t0 = time.monotonic()
         # retried quickly: the bound below times the give-ups, not the reconnect pace
-        answers = list(
-            client.stream(iter(windows), window_timeout_s=0.5, max_in_flight=8, backoff=Backoff(max_s=0.1))
-        )
+        fast = Backoff(max_s=0.1)
+        session = client.stream(iter(windows), window_timeout_s=0.5, max_in_flight=8, backoff=fast)
+        answers = list(session)
     assert time.monotonic() - t0 < 10
     assert [(type(a), a.seq) for a in answers] == [(PoseError, w.seq) for w in windows]
     assert all(isinstance(a, PoseError) and a.reason == "gave_up" for a in answers)
+    stats = session.stats  # a connection that never came up got at most one window, pulled for it
+    assert stats.sent <= len(stats.targets) and stats.pulled == stats.gave_up == len(windows)
 
 
 def test_stream_deadline_and_max_failures():

@@ -92,6 +92,7 @@ class StreamSession::Core {
     if (opt_.max_failures < 0) {
       throw std::invalid_argument("max_failures: must be >= 0, got " + std::to_string(opt_.max_failures));
     }
+    if (opt_.filter) filter_.emplace(*opt_.filter);
     rng_.seed(opt_.seed ? *opt_.seed : std::random_device{}());
     deadline_ = after(Clock::now(), opt_.timeout_s);
     if (opt_.policy == Policy::latest) pump_ = std::thread([this] { pump(); });
@@ -169,6 +170,7 @@ class StreamSession::Core {
       ++head_;
       cv_.notify_all();
       ++(std::holds_alternative<Pose>(*out) ? stats_.poses : stats_.refused);
+      if (auto* pose = std::get_if<Pose>(&*out); pose && filter_) *pose = filter_->apply(*pose);
       return out;
     }
   }
@@ -401,6 +403,7 @@ class StreamSession::Core {
     Message message = window ? request_of(*window) : nullptr;
     lock.lock();
     if (!window) return end_source(err);
+    ++stats_.pulled;
     admit(window->seq, std::move(message));
   }
 
@@ -418,6 +421,7 @@ class StreamSession::Core {
       std::lock_guard<std::mutex> lock(mutex_);
       if (closed_) return;
       if (!window) return end_source(err);
+      ++stats_.pulled;
       if (unsent_.size() >= opt_.max_unsent) {
         unsent_.pop_front();
         ++stats_.dropped;
@@ -430,7 +434,6 @@ class StreamSession::Core {
   // Into the buffer: from now on the window is answered or given up.
   void admit(uint64_t seq, Message message) {
     buffer_.push_back({tail_++, seq, std::move(message), after(Clock::now(), opt_.window_timeout_s)});
-    ++stats_.pulled;
     stats_.max_buffered = std::max(stats_.max_buffered, buffer_.size());
     cv_.notify_all();
   }
@@ -444,6 +447,7 @@ class StreamSession::Core {
   WindowSource source_;
   const Connection conn_;
   const StreamOptions opt_;
+  std::optional<PoseFilter> filter_;
   std::mt19937_64 rng_;
   Clock::time_point deadline_;
 

@@ -7,7 +7,7 @@ include(GoogleTest)
 find_package(nlohmann_json 3 REQUIRED)
 
 set(REPO "${CMAKE_CURRENT_SOURCE_DIR}/../../..")
-add_executable(pepnet_client_test vectors_test.cpp)
+add_executable(pepnet_client_test vectors_test.cpp filter_test.cpp)
 target_link_libraries(pepnet_client_test PRIVATE pepnet_client GTest::gtest_main nlohmann_json::nlohmann_json)
 target_compile_definitions(pepnet_client_test PRIVATE
   PEPNET_VECTORS="${REPO}/clients/vectors" PEPNET_FIXTURES="${REPO}/tests/fixtures/ijrr")

@@ -6,6 +6,7 @@
 
 #include <atomic>
 #include <chrono>
+#include <cmath>
 #include <cstdlib>
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -180,6 +181,28 @@ TEST(Stream, BackpressurePullsLazilyAndBoundsTheBuffer) {
   EXPECT_LE(session.stats().max_buffered, 3u);
 }
 
+TEST(Stream, AFilterSmoothsThePosesAsPoseFilterDoes) {
+  const auto windows = real_windows();
+  pepnet::PoseClient client = served();
+  pepnet::StreamSession raw = client.stream(pepnet::windows_of(windows));
+  pepnet::StreamOptions options;
+  options.filter = pepnet::FilterParams{};
+  pepnet::StreamSession smoothed = client.stream(pepnet::windows_of(windows), options);
+  pepnet::PoseFilter f;
+  bool moved = false;
+  for (const pepnet::Answer& a : raw) {
+    const pepnet::Pose want = f.apply(std::get<pepnet::Pose>(a));
+    const std::optional<pepnet::Answer> b = smoothed.next();
+    ASSERT_TRUE(b);
+    const pepnet::Pose& got = std::get<pepnet::Pose>(*b);
+    for (int i = 0; i < 3; ++i) EXPECT_NEAR(got.translation[i], want.translation[i], 1e-5);  // batches differ
+    for (int i = 0; i < 4; ++i) EXPECT_NEAR(got.quaternion[i], want.quaternion[i], 1e-5);
+    moved = moved || std::abs(got.translation[0] - std::get<pepnet::Pose>(a).translation[0]) > 1e-4;
+  }
+  EXPECT_TRUE(moved);
+  EXPECT_FALSE(smoothed.next());
+}
+
 TEST(Stream, LatestPolicyDropsStaleWindowsAndCountsThem) {
   const auto windows = real_windows();
   const std::size_t total = 300;
@@ -201,6 +224,7 @@ TEST(Stream, LatestPolicyDropsStaleWindowsAndCountsThem) {
   const auto stats = session.stats();
   EXPECT_GT(stats.dropped, 0u);
   EXPECT_EQ(seqs.size() + stats.dropped, total);
+  EXPECT_EQ(stats.pulled, total);  // every window taken from the source, dropped ones too
   EXPECT_TRUE(std::is_sorted(seqs.begin(), seqs.end()));
   EXPECT_EQ(std::adjacent_find(seqs.begin(), seqs.end()), seqs.end());
   EXPECT_EQ(seqs.back(), total - 1);  // the newest window is never dropped
@@ -224,6 +248,10 @@ TEST(Stream, WindowsGivenUpAfterTheirDeadlineAreReportedBySeq) {
     EXPECT_EQ(err.reason, "gave_up");
     EXPECT_EQ(err.seq, five[i].seq);
   }
+  const auto stats = session.stats();  // a connection that never came up got at most one window
+  EXPECT_LE(stats.sent, stats.targets.size());
+  EXPECT_EQ(stats.pulled, 5u);
+  EXPECT_EQ(stats.gave_up, 5u);
 }
 
 TEST(Stream, StreamDeadlineAndMaxFailures) {

@@ -11,6 +11,7 @@
 import type * as grpc from "@grpc/grpc-js";
 import { PoseError, grpcError, poseFromMessage, windowError, type Pose } from "./pose";
 import { encodeWindow, type EncodedWindow } from "./encode";
+import type { PoseFilter } from "./filter";
 import type { Window } from "./windower";
 
 export type Policy = "all" | "latest";
@@ -32,11 +33,12 @@ export interface StreamOptions {
   timeoutMs?: number | null; // the whole stream's deadline (default none)
   backoff?: Partial<Backoff>;
   maxFailures?: number | null; // consecutive failed connections before giving up (default none)
+  filter?: PoseFilter; // smooths the poses yielded (refusals pass through)
 }
 
 export interface StreamStats {
   pulled: number; // windows taken from the caller
-  sent: number; // window messages written, resends included
+  sent: number; // window messages handed to gRPC, resends included
   resent: number;
   poses: number;
   refused: number; // windows the server refused (a PoseError with its rule)
@@ -92,6 +94,7 @@ export class StreamSession implements AsyncIterable<Answer> {
   private readonly deadline: number;
   private readonly backoff: Backoff;
   private readonly maxFailures: number | null;
+  private readonly filter: PoseFilter | undefined;
   private readonly source: Iterator<Window> | AsyncIterator<Window>;
   private buffer: Entry[] = []; // pulled, unanswered; buffer[0].k === head
   private head = 0;
@@ -135,6 +138,7 @@ export class StreamSession implements AsyncIterable<Answer> {
     this.deadline = options.timeoutMs == null ? Infinity : Date.now() + options.timeoutMs;
     this.backoff = { initialMs: 50, maxMs: 2000, multiplier: 2, jitter: 0.2, ...options.backoff };
     this.maxFailures = options.maxFailures ?? null;
+    this.filter = options.filter;
     const w: any = windows;
     this.source = typeof w[Symbol.asyncIterator] === "function" ? w[Symbol.asyncIterator]() : w[Symbol.iterator]();
   }
@@ -219,9 +223,13 @@ export class StreamSession implements AsyncIterable<Answer> {
         this.buffer.shift();
         this.head++;
         this.notify();
-        if (out instanceof PoseError) this.stats.refused++;
-        else this.stats.poses++;
-        yield out;
+        if (out instanceof PoseError) {
+          this.stats.refused++;
+          yield out;
+        } else {
+          this.stats.poses++;
+          yield this.filter ? this.filter.apply(out) : out;
+        }
       }
     } finally {
       this.close();
@@ -315,7 +323,12 @@ export class StreamSession implements AsyncIterable<Answer> {
     call.on("data", (answer: any) => this.post({ g, answer }));
     call.on("error", (error: grpc.ServiceError) => this.post({ g, end: true, error }));
     call.on("end", () => this.post({ g, end: true }));
-    void this.write(g, call);
+    const up = { now: false }; // the server's initial metadata arrived (it sends it first)
+    call.once("metadata", () => {
+      up.now = true;
+      this.notify();
+    });
+    void this.write(g, call, up);
   }
 
   private dropCall(): void {
@@ -344,9 +357,17 @@ export class StreamSession implements AsyncIterable<Answer> {
   }
 
   /** The windows of call g: the buffered ones again, then new ones while slots are free. */
-  private async write(g: number, call: grpc.ClientDuplexStream<any, any>): Promise<void> {
+  private async write(g: number, call: grpc.ClientDuplexStream<any, any>, up: { now: boolean }): Promise<void> {
     let cursor = this.head;
+    let written = 0;
     while (this.gen === g && !this.closed) {
+      // One window goes ahead of the server's metadata, the rest wait for it, as in the Python and C++
+      // SDKs (whose gRPC write blocks until sent): grpc-js would queue every write to a call that
+      // never comes up, counting them as sent and pulling the caller for windows it must give up.
+      if (written > 0 && !up.now) {
+        await this.changed();
+        continue;
+      }
       cursor = Math.max(cursor, this.head);
       if (cursor < this.tail) {
         const entry = this.buffer[cursor - this.head];
@@ -355,6 +376,7 @@ export class StreamSession implements AsyncIterable<Answer> {
         this.stats.sent++;
         if (entry.sends > 1) this.stats.resent++;
         cursor++;
+        written++;
         if (!call.write(entry.message)) {
           await Promise.race([new Promise((resolve) => call.once("drain", resolve)), this.changed()]);
         }
@@ -388,14 +410,16 @@ export class StreamSession implements AsyncIterable<Answer> {
         this.pulling = false;
       }
       if (r.done) this.endSource(undefined);
-      else this.admit(r.value);
+      else {
+        this.stats.pulled++;
+        this.admit(r.value);
+      }
     }
   }
 
   private admit(window: Window): void {
     const deadline = this.windowTimeoutMs === null ? Infinity : Date.now() + this.windowTimeoutMs;
     this.buffer.push({ k: this.tail++, window, message: { window: encodeWindow(window) }, deadline, sends: 0 });
-    this.stats.pulled++;
     this.stats.maxBuffered = Math.max(this.stats.maxBuffered, this.buffer.length);
     this.notify();
   }
@@ -414,6 +438,7 @@ export class StreamSession implements AsyncIterable<Answer> {
         this.endSource(undefined);
         return;
       }
+      this.stats.pulled++;
       if (this.unsent.length >= this.maxUnsent) {
         this.unsent.shift();
         this.stats.dropped++;

@@ -7,7 +7,7 @@ import { test } from "node:test";
 import * as assert from "node:assert/strict";
 import { readFileSync } from "node:fs";
 import * as path from "node:path";
-import { LocalPoseModel, PoseClient, PoseError, Windower, type Pose, type Window } from "../src";
+import { LocalPoseModel, PoseClient, PoseError, PoseFilter, Windower, type Pose, type Window } from "../src";
 import { VECTORS, pushInChunks } from "./support";
 
 const url = process.env.PEPNET_TEST_SERVER;
@@ -72,6 +72,7 @@ test("StreamSession against a real server", { skip }, async (t) => {
     for await (const a of session) if (!(a instanceof PoseError)) seqs.push(a.seq);
     assert.ok(session.stats.dropped > 0);
     assert.equal(seqs.length + session.stats.dropped, total);
+    assert.equal(session.stats.pulled, total); // every window taken from the caller, dropped ones too
     assert.deepEqual(seqs, [...new Set(seqs)].sort((a, b) => a - b));
     assert.equal(seqs[seqs.length - 1], total - 1);
   });
@@ -83,6 +84,12 @@ test("StreamSession against a real server", { skip }, async (t) => {
     for await (const a of gone.stream(windows, { windowTimeoutMs: 500, backoff: { maxMs: 100 } })) answers.push(a);
     assert.ok(Date.now() - started < 10_000);
     assert.deepEqual(answers.map((a) => [a instanceof PoseError && a.reason, a.seq]), windows.map((w) => ["gave_up", w.seq]));
+    const outage = gone.stream(windows, { windowTimeoutMs: 300, backoff: { maxMs: 50 } });
+    for await (const _ of outage);
+    // at most one window is written ahead of a connection that never comes up, and pulled for it
+    const { pulled, sent, gaveUp, targets } = outage.stats;
+    assert.ok(sent <= targets.length && gaveUp === pulled && pulled === windows.length, JSON.stringify(outage.stats));
+    assert.ok(targets.length >= windows.length, JSON.stringify(outage.stats));
     const session = gone.stream(windows, { windowTimeoutMs: null, timeoutMs: 800 });
     const given: (Pose | PoseError)[] = [];
     await assert.rejects(
@@ -99,6 +106,19 @@ test("StreamSession against a real server", { skip }, async (t) => {
       { name: "PoseError", reason: "unavailable", message: /3 connections failed in a row/ },
     );
     gone.close();
+  });
+
+  await t.test("filter: the poses are smoothed as PoseFilter smooths them", async () => {
+    const raw: Pose[] = [];
+    for await (const a of client.stream(windows)) raw.push(a as Pose);
+    const smoothed: Pose[] = [];
+    for await (const a of client.stream(windows, { filter: new PoseFilter() })) smoothed.push(a as Pose);
+    const f = new PoseFilter();
+    const rows = (poses: Pose[]) => poses.map((p) => [...p.translation, ...p.quaternion, ...p.euler]);
+    const want = rows(raw.map((p) => f.apply(p)));
+    // within the model's own spread between batches of different sizes
+    rows(smoothed).forEach((r, i) => r.forEach((v, j) => assert.ok(Math.abs(v - want[i][j]) < 1e-5, `pose ${i}[${j}]`)));
+    assert.ok(rows(smoothed).some((r, i) => Math.abs(r[0] - rows(raw)[i][0]) > 1e-4)); // the filter moved them
   });
 
   await t.test("the caller's exception comes through unchanged, after the answers", async () => {

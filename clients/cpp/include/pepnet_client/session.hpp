@@ -20,6 +20,7 @@
 #include <utility>
 #include <vector>
 
+#include "pepnet_client/filter.hpp"
 #include "pepnet_client/pose.hpp"
 #include "pepnet_client/windower.hpp"
 
@@ -55,6 +56,7 @@ struct StreamOptions {
   Backoff backoff;
   int max_failures = 0;                       // connections in a row without an answer; 0: no limit
   std::optional<uint64_t> seed;               // of the backoff's jitter
+  std::optional<FilterParams> filter;         // smooth the poses handed out with a PoseFilter of these
 };
 
 struct StreamStats {

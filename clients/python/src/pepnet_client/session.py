@@ -482,7 +482,6 @@ class _Core:
         message = pb.StreamPosesRequest(window=window.encode())
         self.buffer.append(_Entry(self._tail, window, message, deadline))
         self._tail += 1
-        self.stats.pulled += 1
         self.stats.max_buffered = max(self.stats.max_buffered, len(self.buffer))
         self._cv.notify_all()
 
@@ -501,6 +500,7 @@ class _Core:
                 self._end_source(err)
                 return
             with self._cv:
+                self.stats.pulled += 1
                 self._admit(window)
 
     def _pump(self) -> None:
@@ -517,6 +517,7 @@ class _Core:
             with self._cv:
                 if self._closed:
                     return
+                self.stats.pulled += 1
                 if len(self._unsent) >= self.max_unsent:
                     self._unsent.popleft()
                     self.stats.dropped += 1
