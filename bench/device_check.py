@@ -18,8 +18,8 @@ limit keeps what it finished, and a phase that fails is recorded without ending 
 6. plan: epochs per variant from those times and what is left of the budget (`plan_epochs`:
    at least --min-epochs, 100, for PEPNet-tiny and the CNN where that leaves full PEPNet two);
 7. train: every variant resumed from its first epoch onto its planned cosine (the first epoch of
-   a cosine does not depend on its length, so this is the planned run), stopped after the epoch in
-   which the budget ran out;
+   a cosine does not depend on its length, so this is the planned run), stopped before an epoch
+   that would end past the budget (less the reserve for scoring);
 8. score: the benchmark's own run function (`scene_benchmark.run`, `protocol.run`) finds the run
    trained and scores it exactly as `pepnet benchmark scene run` / `protocol` would;
 9. report: report.md (speeds, the benchmark's table, ratios to the frame CNN with their spread over
@@ -239,6 +239,7 @@ def install() -> None:
     except ImportError:
         if os.environ.get(RESTARTED):
             raise
+    print(f"install: pepnet is not importable; pip install --no-deps -e {ROOT}", flush=True)
     pip = [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation"]
     env = dict(os.environ)
     if subprocess.run([*pip, "-e", str(ROOT)]).returncode != 0:  # a read-only environment
@@ -451,8 +452,9 @@ def step_speed(model: str, device: str, batch: int, steps: int) -> float:
 
 
 def train_epochs(cfg, device: str, deadline: float, log_path: Path) -> dict:
-    """Train cfg's remaining epochs (a fresh run, or cfg.resume's) in this process, stopping after the
-    epoch during which the deadline passed; the trainer's lines and bars go to log_path."""
+    """Train cfg's remaining epochs (a fresh run, or cfg.resume's) in this process, stopping before an
+    epoch that would end past the deadline (by the last epoch's time); the trainer's lines and bars
+    go to log_path."""
     import torch
 
     from pepnet.model.train import Processes, end_epoch, fit_epoch, set_up
@@ -462,12 +464,12 @@ def train_epochs(cfg, device: str, deadline: float, log_path: Path) -> dict:
         run = set_up(replace(cfg, device=device), Processes(device=torch.device(device)))
         setup_s, epochs = time.perf_counter() - t0, []
         for epoch in range(run.start, cfg.epochs + 1):
+            if time.time() + (epochs[-1] if epochs else 0.0) > deadline:
+                print(f"deadline: stopped before epoch {epoch} of {cfg.epochs}", flush=True)
+                break
             t1 = time.perf_counter()
             end_epoch(run, fit_epoch(run, epoch))
             epochs.append(time.perf_counter() - t1)
-            if time.time() > deadline and epoch < cfg.epochs:
-                print(f"deadline: stopped after epoch {epoch} of {cfg.epochs}", flush=True)
-                break
     return {"setup_s": round(setup_s, 2), "epoch_s": [round(s, 3) for s in epochs], "history": run.history}
 
 
@@ -568,12 +570,18 @@ def main(argv: list[str] | None = None) -> int:
         rec.log(json.dumps(rec.data["env"]))
 
     tests = None if args.skip_tests else start_tests(args.out)
-    with rec.phase("data") as built:
+    quiet = (logs / "data.log").open("w")  # the simulator's progress bars
+    with rec.phase("data") as built, contextlib.redirect_stdout(quiet), contextlib.redirect_stderr(quiet):
         data.build()
+    quiet.close()
     if tests:
         with rec.phase("tests") as entry:
             process, log = tests
-            entry["returncode"] = process.wait()
+            try:  # a hung test must not take the lease: at most half of what is left
+                entry["returncode"] = process.wait(timeout=max(30.0, (deadline - time.time()) / 2))
+            except subprocess.TimeoutExpired:
+                process.kill()
+                entry["returncode"] = process.wait()
             log.close()
             rec.data["tests"] = test_counts((args.out / "tests.log").read_text())
             rec.log(f"tests: {rec.data['tests']}")
@@ -604,6 +612,7 @@ def main(argv: list[str] | None = None) -> int:
                 cfg = replace(
                     data.config(model, seed, 1), batch_size=scale.batch_size, num_workers=args.workers
                 )
+                shutil.rmtree(cfg.out, ignore_errors=True)  # a fresh run: nothing of an earlier call's
                 done = train_epochs(cfg, args.device, math.inf, logs / f"{run_name(model, seed)}.log")
                 runs[run_name(model, seed)] = {
                     "setup_s": done["setup_s"],
@@ -629,17 +638,19 @@ def main(argv: list[str] | None = None) -> int:
                 name = run_name(model, seed)
                 first, cfg = data.config(model, seed, 1), data.config(model, seed, plan[model])
                 if first.out != cfg.out:  # the scene benchmark names a run by its epochs
-                    shutil.copytree(first.out, cfg.out, dirs_exist_ok=True)
+                    shutil.rmtree(cfg.out, ignore_errors=True)
+                    shutil.copytree(first.out, cfg.out)
                 cfg = replace(cfg, batch_size=scale.batch_size, num_workers=args.workers)
                 cfg.resume = str(Path(cfg.out) / "last.pt")
                 t0 = time.perf_counter()
                 done = train_epochs(cfg, args.device, deadline - scale.reserve_s, logs / f"{name}.log")
                 epochs = done["history"][-1]["epoch"]
-                if epochs < plan[model]:  # stopped early: scored under the epochs it has
-                    short = data.run_dir(model, seed, epochs)
-                    if short != Path(cfg.out):
-                        Path(cfg.out).rename(short)
                 run_dirs[name] = data.run_dir(model, seed, epochs)
+                if run_dirs[name] != Path(cfg.out):  # stopped early, and the benchmark names runs by epochs
+                    shutil.rmtree(
+                        run_dirs[name], ignore_errors=True
+                    )  # the first epoch's, if it stopped there
+                    Path(cfg.out).rename(run_dirs[name])
                 runs[name].update(
                     epochs_planned=plan[model],
                     epochs_done=epochs,

@@ -66,3 +66,23 @@ def test_ratios_per_part_and_seed_with_their_range():
     assert r["pepnet"]["tx"] == {"median": 1.25, "min": 0.5, "max": 1.5, "n": 4}  # 0.5, 1.5, 1.5, 1.0
     assert r["pepnet"]["rx"] == {"median": 1.0, "min": 0.5, "max": 1.5, "n": 3}  # 1.5, 1.0, 0.5
     assert r["baseline"]["tx"]["median"] == 1.0
+
+
+@pytest.mark.slow
+def test_training_resumes_onto_the_planned_epochs_and_stops_at_the_deadline(tmp_path):
+    from train_support import tiny_sequence
+
+    from pepnet.model.train import TrainConfig
+
+    cfg = TrainConfig(
+        sequences=[str(tiny_sequence())], out=str(tmp_path / "run"), model="baseline", max_windows=48,
+        batch_size=8, epochs=1,
+    )  # fmt: skip
+    first = dc.train_epochs(cfg, "cpu", float("inf"), tmp_path / "log")
+    assert [h["epoch"] for h in first["history"]] == [1] and len(first["epoch_s"]) == 1
+    longer = dc.replace(cfg, epochs=3, resume=str(tmp_path / "run" / "last.pt"))
+    late = dc.train_epochs(longer, "cpu", 0.0, tmp_path / "log")  # the deadline has passed
+    assert [h["epoch"] for h in late["history"]] == [1] and late["epoch_s"] == []
+    done = dc.train_epochs(longer, "cpu", float("inf"), tmp_path / "log")
+    assert [h["epoch"] for h in done["history"]] == [1, 2, 3]
+    assert "deadline: stopped before epoch 2 of 3" in (tmp_path / "log").read_text()
