@@ -32,7 +32,6 @@ window.pepnetViewer = {
   get error() { return run.error; },
   get poses() { return run.poses; },
   get filtered() { return run.filtered; },
-  get truth() { return run.truth; },
   screenPoints: () => view.screenPoints(),
 };
 
