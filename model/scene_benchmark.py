@@ -256,17 +256,22 @@ def smoothed(pred: np.ndarray, labels: WindowLabels, **params: float) -> np.ndar
     return np.concatenate([translation, euler], axis=1)
 
 
-def score_filter(result: dict, run_dir: str | Path, **params: float) -> dict:
-    """A finished run's held-out medians and jitter with the pose filter (params: PoseFilter's)."""
-    preds = np.load(Path(run_dir) / "held_out.npz")
-    names = list(result["held_out"])
-    held = held_out_windows([Path(result["held_out_paths"][n]) for n in names], 1024)
+def _filtered(held: list[HeldOut], preds: list[np.ndarray], **params: float) -> dict:
+    """Held-out medians and jitter of the predictions after the pose filter (params: PoseFilter's)."""
     per_path, jitters = {}, {}
-    for h in held:
-        pred = smoothed(preds[h.name], h.labels, **params)
+    for h, p in zip(held, preds, strict=True):
+        pred = smoothed(p, h.labels, **params)
         per_path[h.name] = errors_of(pred, h.labels).summary()
         jitters[h.name] = jitter(pred, h.labels)
     return {"params": params, "held_out": per_path, "mean": mean_of_medians(per_path), "jitter": jitters}
+
+
+def score_filter(result: dict, run_dir: str | Path, **params: float) -> dict:
+    """A finished run's held-out medians and jitter with the pose filter, from its kept predictions."""
+    preds = np.load(Path(run_dir) / "held_out.npz")
+    names = list(result["held_out"])
+    held = held_out_windows([Path(result["held_out_paths"][n]) for n in names], 1024)
+    return _filtered(held, [preds[h.name] for h in held], **params)
 
 
 def run(root: str | Path, out: str | Path, scene: str, spec: RunSpec, threads: int | None = None) -> dict:
@@ -276,7 +281,7 @@ def run(root: str | Path, out: str | Path, scene: str, spec: RunSpec, threads: i
     from pepnet.model.train import TrainConfig, train
 
     scene_spec = get_scene(scene)
-    train_paths, held_paths = scene_paths(root, scene_spec, spec.paths)
+    train_paths, _ = scene_paths(root, scene_spec, spec.paths)
     run_dir = Path(out) / scene / spec.name
     result_path = run_dir / "scene.json"
     if result_path.is_file():
@@ -298,20 +303,30 @@ def run(root: str | Path, out: str | Path, scene: str, spec: RunSpec, threads: i
     )
     train(cfg)
     interpolation = evaluate(run_dir / "best.pt", run_dir / "interpolation", plots=False)["mean"]
-    held = held_out_windows(held_paths, cfg.num_points)
-    preds = predict_held_out(run_dir / "best.pt", held)
+    result = {"scene": scene, "run": spec.name, "spec": asdict(spec), "interpolation": interpolation}
+    result |= score(root, run_dir / "best.pt", scene, keep=run_dir / "held_out.npz")
+    write_bytes_atomic(result_path, json.dumps(result, indent=2).encode())
+    return result
+
+
+def score(root: str | Path, checkpoint: str | Path, scene: str, keep: str | Path | None = None) -> dict:
+    """A checkpoint's held-out medians (per path and their mean) and jitter on a built scene's
+    held-out paths, raw and with the pose filter at its defaults; keep: an .npz for the predictions."""
+    from pepnet.model.checkpoint import load_checkpoint
+
+    _, held_paths = scene_paths(root, get_scene(scene), 1)
+    num_points = load_checkpoint(checkpoint).data_summary["num_points"]  # the windows it was trained on
+    held = held_out_windows(held_paths, num_points)
+    preds = predict_held_out(checkpoint, held)
     result = {
-        "scene": scene,
-        "run": spec.name,
-        "spec": asdict(spec),
-        "interpolation": interpolation,
         "held_out": {h.name: errors_of(p, h.labels).summary() for h, p in zip(held, preds, strict=True)},
         "held_out_paths": {h.name: str(p) for h, p in zip(held, held_paths, strict=True)},
         "jitter": {h.name: jitter(p, h.labels) for h, p in zip(held, preds, strict=True)},
     }
     result["mean"] = mean_of_medians(result["held_out"])
-    np.savez_compressed(run_dir / "held_out.npz", **{h.name: p for h, p in zip(held, preds, strict=True)})
-    write_bytes_atomic(result_path, json.dumps(result, indent=2).encode())
+    if keep:
+        np.savez_compressed(keep, **{h.name: p for h, p in zip(held, preds, strict=True)})
+    result["filtered"] = _filtered(held, preds)
     return result
 
 

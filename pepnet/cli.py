@@ -336,6 +336,24 @@ def scene_run(
         raise typer.BadParameter(str(err)) from None
 
 
+@scene_app.command("score")
+def scene_score(
+    checkpoint: Annotated[str, typer.Argument(help="A checkpoint (as pepnet/assets/pepnet-tiny.pt).")],
+    scenes: Annotated[str, typer.Option(help="What `pepnet benchmark scene build` wrote.")] = "data/scenes",
+    scene: Annotated[str, typer.Option(help="The scene: shapes or poster.")] = "shapes",
+) -> None:
+    """A checkpoint's median errors and jitter on the scene's held-out paths, raw and filtered (JSON)."""
+    import json
+
+    from pepnet.model import scene_benchmark as sb
+
+    try:
+        result = sb.score(scenes, checkpoint, scene)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+    typer.echo(json.dumps({k: result[k] for k in ("mean", "held_out", "jitter", "filtered")}, indent=2))
+
+
 @scene_app.command("report")
 def scene_report(
     out: Annotated[

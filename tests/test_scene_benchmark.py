@@ -196,6 +196,13 @@ def test_the_scene_benchmark_end_to_end(tmp_path):
         assert smooth["step_m"] < 0.5 * raw["step_m"] and smooth["step_deg"] < 0.5 * raw["step_deg"]
         assert run["filtered"]["held_out"][name]["windows"] == run["held_out"][name]["windows"]
 
+    # any checkpoint scores the same way (the bundled model's held-out figure in docs/RESULTS.md)
+    best = out / "shapes" / "pepnet-tiny-k2-w16-e1-seed0" / "best.pt"
+    scored = runner.invoke(app, ["benchmark", "scene", "score", str(best), "--scenes", str(scenes)])
+    assert scored.exit_code == 0, scored.output
+    assert json.loads(scored.output)["mean"] == run["mean"]
+    assert json.loads(scored.output)["filtered"]["mean"] == run["filtered"]["mean"]
+
     bad = runner.invoke(app, ["benchmark", "scene", "run", str(scenes), "--paths", "17", "--out", str(out)])
     assert bad.exit_code == 2 and "paths" in bad.output
     unbuilt = runner.invoke(
