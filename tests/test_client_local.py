@@ -3,9 +3,13 @@ the same Pose type, and the server's window rules with the field named."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
-from client_support import CLIENTS  # noqa: F401  (puts the SDK on sys.path)
+from client_support import CLIENTS  # puts the SDK on sys.path
 from pepnet_client import Pose, PoseClient, Window
 from pepnet_client.local import LocalPoseModel
 from server_support import ServerThread, real_windows, tiny_model
@@ -45,3 +49,13 @@ def test_local_model_refuses_what_the_server_refuses():
         local.predict(Window.of(t, w.x, w.y))
     with pytest.raises(ValueError, match="path: no such model file"):
         LocalPoseModel("/nonexistent.onnx")
+
+
+def test_local_pose_model_is_exported_without_importing_onnxruntime():
+    code = (
+        "import sys; from pepnet_client import LocalPoseModel; "
+        "print(LocalPoseModel.__module__, 'onnxruntime' in sys.modules)"
+    )
+    env = {**os.environ, "PYTHONPATH": str(CLIENTS / "python" / "src")}
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert run.stdout.split() == ["pepnet_client.local", "False"]
