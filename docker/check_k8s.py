@@ -54,7 +54,12 @@ def image_user(dockerfile: Path) -> tuple[int, int]:
 
 
 def check(docs: list[Doc], root: Path) -> list[str]:
-    problems: list[str] = []
+    """Every problem; the checks between manifests only once each one matches its schema."""
+    return schemas(docs) or [*left_out(docs, root), *pods(docs, root), *references(docs)]
+
+
+def schemas(docs: list[Doc]) -> list[str]:
+    problems = []
     version = kubernetes_validate.latest_version()
     for doc in docs:
         try:
@@ -63,17 +68,26 @@ def check(docs: list[Doc], root: Path) -> list[str]:
             problems.append(f"{ref(doc)}: {'.'.join(map(str, err.path))}: {err.message} (schema {version})")
         except kubernetes_validate.SchemaNotFoundError as err:
             problems.append(f"{ref(doc)}: {err.message}")
+    return problems
 
+
+def left_out(docs: list[Doc], root: Path) -> list[str]:
+    """The manifests in k8s/ that the kustomization does not build."""
+    problems = []
     built = {(d["kind"], d["metadata"]["name"]) for d in docs}
     for path in sorted((root / "k8s").glob("*.yaml")):
         for doc in yaml.safe_load_all(path.read_text()):
             if doc and doc["kind"] != "Kustomization" and (doc["kind"], doc["metadata"]["name"]) not in built:
                 problems.append(f"{ref(doc)}: {path.name}: not in the kustomization's build")
+    return problems
 
-    templates = list(pod_templates(docs))
+
+def pods(docs: list[Doc], root: Path) -> list[str]:
+    """Each pod template: its own selectors, ConfigMap names, user, quantities and probe ports."""
+    problems = []
     config_maps = {d["metadata"]["name"] for d in docs if d["kind"] == "ConfigMap"}
     uid, gid = image_user(root / "server.Dockerfile")
-    for workload, template in templates:
+    for workload, template in pod_templates(docs):
         where = ref(workload)
         match = workload["spec"]["selector"].get("matchLabels", {})
         if not selects(match, template):
@@ -114,7 +128,14 @@ def check(docs: list[Doc], root: Path) -> list[str]:
                 port = c.get(probe, {}).get("httpGet", {}).get("port")
                 if isinstance(port, str) and port not in port_names:
                     problems.append(f"{at}: {probe}.httpGet.port: no container port named {port!r}")
+    return problems
 
+
+def references(docs: list[Doc]) -> list[str]:
+    """What points at the pods: the autoscaler's target, the Services' and budget's selectors and
+    the Services' target ports."""
+    problems = []
+    templates = list(pod_templates(docs))
     deployments = {(d["apiVersion"], d["kind"], d["metadata"]["name"]) for d, _ in templates}
     for doc in docs:
         where = ref(doc)
