@@ -374,7 +374,7 @@ async def create_grpc_server(engine: Engine) -> tuple[grpc.aio.Server, int]:
     names = [SERVICE, kserve.SERVICE, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name]
     names.append(reflection.SERVICE_NAME)
     reflection.enable_server_reflection(names, server, pool=kserve.reflection_pool(names))
-    address = f"{s.host}:{s.grpc_port}"
+    address = f"[{s.host}]:{s.grpc_port}" if ":" in s.host else f"{s.host}:{s.grpc_port}"  # IPv6: [::1]:port
     try:
         if s.tls:
             assert s.tls_cert is not None and s.tls_key is not None

@@ -59,11 +59,12 @@ class OncePer(logging.Filter):
 
 
 def configure(level: str) -> None:
-    """JSON lines for our logger and for uvicorn's, grpc's and asyncio's (grpc core's own C++ prints
-    are switched off by `pepnet serve`, GRPC_VERBOSITY=NONE, before grpc loads)."""
+    """JSON lines for our logger, uvicorn's, grpc's, asyncio's and Python's warnings (grpc core's
+    own C++ prints are switched off by `pepnet serve`, GRPC_VERBOSITY=NONE, before grpc loads)."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter())
-    for name in ("pepnet", "uvicorn", "uvicorn.error", "grpc", "asyncio"):
+    logging.captureWarnings(True)  # Python's warnings (numpy's RuntimeWarning, ...) as JSON lines too
+    for name in ("pepnet", "uvicorn", "uvicorn.error", "grpc", "asyncio", "py.warnings"):
         logger = logging.getLogger(name)
         logger.handlers = [handler]
         logger.propagate = False

@@ -81,6 +81,7 @@ class PoseModel:
         providers: Sequence[str] = ("CPUExecutionProvider",),
     ):
         self.path, self.metadata = path, metadata
+        ort.disable_telemetry_events()  # also where onnxruntime started before pepnet.server (__init__)
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.intra_op_num_threads = intra_op_threads

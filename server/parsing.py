@@ -20,6 +20,7 @@ import logging
 import multiprocessing
 import multiprocessing.connection
 import os
+import signal
 import threading
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -36,7 +37,10 @@ PRELOAD = ["pepnet.server.rest", "pepnet.server.oip"]
 
 def _exit_with_the_server() -> None:
     """In each worker: exit when the server does. A worker holds both ends of its job queue and the
-    forkserver's lifeline, so without this a killed server (SIGKILL) would leave both behind."""
+    forkserver's lifeline, so without this a killed server (SIGKILL) would leave both behind. Ctrl-C
+    reaches the whole process group: the server drains and ends the workers, which ignore it
+    (otherwise each prints a KeyboardInterrupt traceback into the JSON logs)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     server = multiprocessing.parent_process()
     assert server is not None
 
@@ -103,4 +107,7 @@ class ParsePool:
         return self._pool
 
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        """After the doors have closed (the workers are idle): end them and wait, so that their
+        queues' semaphores are released (else multiprocessing's resource tracker reports them
+        leaked, in plain text, at exit)."""
+        self._pool.shutdown(wait=True, cancel_futures=True)

@@ -60,7 +60,7 @@ class PoseServer:
         self._app = create_app(self.engine)
         config = uvicorn.Config(
             self._app,
-            host=s.host,
+            host="" if s.host == "::" else s.host,  # "": every address, IPv4 and IPv6, as gRPC's [::]
             port=s.http_port,
             http=limited_protocol(self.engine.metrics, s.http_max_connections, s.header_timeout_s),
             lifespan="off",

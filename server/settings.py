@@ -140,6 +140,10 @@ class ServerSettings(BaseSettings):
     def _check(self) -> ServerSettings:
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("tls_cert and tls_key: give both or neither")
+        if self.http_port == self.grpc_port != 0:
+            raise ValueError(
+                f"http_port and grpc_port: the doors need a port each, got {self.http_port} for both"
+            )
         if self.min_events is not None and self.min_events > self.max_events:
             raise ValueError(f"min_events: must be <= max_events ({self.max_events}), got {self.min_events}")
         return self

@@ -9,6 +9,7 @@ server's B = 1 poses (tests/test_client_local.py holds them within 1e-6).
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
@@ -32,6 +33,8 @@ class LocalPoseModel:
     """
 
     def __init__(self, path: str | Path, *, threads: int = 1, providers: Sequence[str] | None = None):
+        # onnxruntime's telemetry off (a device id on disk, uploads); read when onnxruntime starts
+        os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
         try:
             import onnxruntime as ort
         except ImportError as err:  # pragma: no cover - depends on the install
@@ -39,6 +42,7 @@ class LocalPoseModel:
         self.path = Path(path)
         if not self.path.is_file():
             raise ValueError(f"path: no such model file {self.path}")
+        ort.disable_telemetry_events()  # where onnxruntime had started before
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
