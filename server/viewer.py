@@ -109,6 +109,7 @@ def viewer_router(engine: Engine, bodies: BodyReader) -> APIRouter:
     router = APIRouter(include_in_schema=False)
     files = page_files()
     n, limits = engine.metadata.num_points, engine.limits
+    simulating = asyncio.Lock()  # one simulation at a time: each is seconds of a core's time
 
     async def poses(request: Request, windows: list[Window], head: list[bytes]) -> AsyncIterator[bytes]:
         call = request.state.call
@@ -158,7 +159,10 @@ def viewer_router(engine: Engine, bodies: BodyReader) -> APIRouter:
     async def stream_simulated(request: Request, windows: str = "200", path: str | None = None) -> Response:
         count = integer("windows", windows, 1, MAX_SIMULATED)
         motion_seed = None if path is None else integer("path", path, 0, 2**31 - 1)
-        events, truth = await asyncio.to_thread(simulated, engine.metadata, motion_seed, count, n)
+        if simulating.locked():
+            raise ServeError("queue_full", "simulate: one simulation at a time, and one is running", "path")
+        async with simulating:
+            events, truth = await asyncio.to_thread(simulated, engine.metadata, motion_seed, count, n)
         return stream(request, events, truth)
 
     @router.get("/v1/viewer/model.onnx")
