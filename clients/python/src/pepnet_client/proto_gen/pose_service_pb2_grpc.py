@@ -67,7 +67,10 @@ class PoseServiceServicer:
         """Windows in, poses (or per-window errors) out in the same order. The server
         holds a bounded number of unanswered windows per stream and stops reading
         when that many are outstanding: a client that stops reading poses is
-        slowed down, never buffered without bound.
+        slowed down, never buffered without bound. The call's metadata
+        `pepnet-filter: one-euro` asks for the poses smoothed over time (a one-euro
+        filter on translation and rotation, by pose time; `none`, the default: the
+        model's own poses).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
