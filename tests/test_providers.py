@@ -61,7 +61,7 @@ def test_pepnet_serve_stops_before_listening_on_a_provider_it_lacks():
         result = CliRunner().invoke(app, ["serve", *flags], env=env)
         assert result.exit_code == 2, result.output
         text = " ".join(result.output.split())  # as the console wrapped it
-        assert "providers: Value error, must be providers this onnxruntime build has" in text
+        assert "providers: must be providers this onnxruntime build has" in text
         assert f"got '{CUDA}' at index 0 (flag --providers or PEPNET_PROVIDERS)" in text
 
 
