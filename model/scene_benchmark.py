@@ -426,6 +426,25 @@ def markdown(table: dict[str, dict[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def plot_curves(out: str | Path, plots: str | Path) -> list[Path]:
+    """Per scene and K: the learning curves of every run trained on K paths (training loss and
+    validation medians, the validation windows being a tenth of the training paths' windows)."""
+    from pepnet.model.plots import learning_curves
+
+    written = []
+    for scene, runs in report(out).items():
+        by_k: dict[int, dict[str, list[dict]]] = {}
+        for name, r in runs.items():
+            history = Path(out) / scene / name / "history.json"
+            if "spec" in r and history.is_file():
+                by_k.setdefault(r["spec"]["paths"], {})[name] = json.loads(history.read_text())
+        for k, histories in sorted(by_k.items()):
+            path = Path(plots) / f"curves_{scene}_k{k}.png"
+            learning_curves(histories, path, title=f"{scene}: {k} training paths")
+            written.append(path)
+    return written
+
+
 def plot_distance(out: str | Path, plots: str | Path) -> list[Path]:
     """Per scene with a nearest-pose reference: every run's held-out error against the distance to the
     nearest training pose (model/plots.py), for the runs trained on that reference's K paths."""

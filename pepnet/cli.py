@@ -359,7 +359,9 @@ def scene_report(
     out: Annotated[
         str, typer.Argument(help="The run folder of `pepnet benchmark scene run`.")
     ] = "runs/scenes",
-    plots: Annotated[str | None, typer.Option(help="Write error-against-distance plots here.")] = None,
+    plots: Annotated[
+        str | None, typer.Option(help="Write the error-against-distance plots and learning curves here.")
+    ] = None,
 ) -> None:
     """The held-out and interpolation medians of every finished run and reference, per scene."""
     from pepnet.model import scene_benchmark as sb
@@ -369,7 +371,7 @@ def scene_report(
         raise typer.BadParameter(f"out: no finished runs under {out}")
     typer.echo(sb.markdown(table))
     if plots:
-        for path in sb.plot_distance(out, plots):
+        for path in sb.plot_distance(out, plots) + sb.plot_curves(out, plots):
             console.print(str(path))
 
 

@@ -188,6 +188,7 @@ def test_the_scene_benchmark_end_to_end(tmp_path):
     for row in ("pepnet-tiny-k2-w16-e1-seed0", "constant-k2", "nearest-pose-k2"):
         assert f"| {row} |" in report.output
     assert (tmp_path / "plots" / "distance_shapes_k2.png").stat().st_size > 10_000
+    assert (tmp_path / "plots" / "curves_shapes_k2.png").stat().st_size > 10_000
     # the report scored the run with the SDKs' pose filter too: the same windows, far less jitter
     run = json.loads((out / "shapes" / "pepnet-tiny-k2-w16-e1-seed0" / "scene.json").read_text())
     for name, raw in run["jitter"].items():
