@@ -199,6 +199,13 @@ def test_the_scene_benchmark_end_to_end(tmp_path):
 
     # any checkpoint scores the same way (the bundled model's held-out figure in docs/RESULTS.md)
     best = out / "shapes" / "pepnet-tiny-k2-w16-e1-seed0" / "best.pt"
+    from pepnet.model.checkpoint import load_checkpoint
+
+    assert load_checkpoint(best).data_summary["scene"] == {
+        "texture": "shapes",
+        "scene_seed": 3,
+        "paths": [{"motion": "survey", "motion_seed": 1001}, {"motion": "survey", "motion_seed": 1002}],
+    }
     scored = runner.invoke(app, ["benchmark", "scene", "score", str(best), "--scenes", str(scenes)])
     assert scored.exit_code == 0, scored.output
     assert json.loads(scored.output)["mean"] == run["mean"]
@@ -214,3 +221,15 @@ def test_the_scene_benchmark_end_to_end(tmp_path):
         app, ["benchmark", "scene", "run", str(scenes), "--scene", "forest", "--out", str(out)]
     )
     assert other.exit_code == 2 and "scene" in other.output
+
+
+def test_the_model_file_names_its_scene_by_the_simulator_seeds():
+    from pepnet.export.onnx_export import scene
+
+    paths = [{"motion": "survey", "motion_seed": 1001}, {"motion": "survey", "motion_seed": 1002}]
+    several_paths = {"sequences": [{"name": "path-1001"}, {"name": "path-1002"}], "scene": None}
+    several_paths["scene"] = {"texture": "shapes", "scene_seed": 3, "paths": paths}
+    assert scene(several_paths) == {"scene": "shapes", "scene_seed": 3}
+    one_recording = {"sequences": [{"name": "shapes_6dof"}], "scene": None}
+    assert scene(one_recording) == {"scene": "shapes_6dof"}
+    assert scene({"sequences": [{"name": "a"}, {"name": "b"}], "scene": None}) == {"scene": ""}
