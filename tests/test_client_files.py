@@ -19,6 +19,7 @@ from pepnet_client.files import micros, read_events
 from server_support import ServerThread
 from support import IJRR
 
+from pepnet.filter import smooth
 from pepnet.model.data.ijrr import read_events as reference_read
 
 
@@ -63,10 +64,12 @@ def test_reader_names_file_and_line(tmp_path):
 def test_stream_command_writes_tum_lines_that_evo_reads(tmp_path):
     file_interface = pytest.importorskip("evo.tools.file_interface")
     source = IJRR / "shapes_rotation" / "events.txt"
-    out = tmp_path / "poses.txt"
-    server = ServerThread(max_windows=8)
+    out, smoothed = tmp_path / "poses.txt", tmp_path / "smoothed.txt"
+    server = ServerThread(max_windows=8, max_batch=1)  # batches of one: both runs get the same poses
     try:
         assert main(["stream", str(source), "--server", server.target, "--out", str(out), "--quiet"]) == 0
+        command = ["stream", str(source), "--server", server.target, "--out", str(smoothed), "--quiet"]
+        assert main([*command, "--smooth"]) == 0
     finally:
         server.stop()
     events = reference_read(source, use_cache=False)
@@ -78,6 +81,13 @@ def test_stream_command_writes_tum_lines_that_evo_reads(tmp_path):
     q = trajectory.orientations_quat_wxyz
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1, atol=1e-5)
     assert out.read_text().splitlines()[1].split()[0] == f"{expected[0]:.6f}"
+    # --smooth: the reference filter over the raw poses (written exactly, repr)
+    raw, filtered = (np.loadtxt(path, ndmin=2) for path in (out, smoothed))
+    t_us = np.asarray(events.t)[1024 : count * 1025 : 1025]
+    x, q = smooth(t_us, raw[:, 1:4], raw[:, 4:8])
+    np.testing.assert_array_equal(filtered[:, 0], raw[:, 0])
+    np.testing.assert_allclose(filtered[:, 1:], np.concatenate([x, q], axis=1), rtol=0, atol=1e-12)
+    assert np.abs(filtered[:, 1:4] - raw[:, 1:4]).max() > 1e-4
 
 
 @pytest.mark.network  # pip fetches hatchling for the isolated build
