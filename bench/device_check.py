@@ -326,23 +326,10 @@ class SceneData:
         return self.runs / self.scene / self.spec(model, seed, epochs).name
 
     def config(self, model: str, seed: int, epochs: int):
-        """The TrainConfig that scene_benchmark.run trains for this run (its label statistics are checked
-        when scoring resumes from the checkpoint, so a difference is an error, not a silent change)."""
+        """The TrainConfig that scene_benchmark.run trains for this run."""
         from pepnet.model import scene_benchmark as sb
-        from pepnet.model.train import TrainConfig
 
-        train_paths, _ = sb.scene_paths(self.root, sb.get_scene(self.scene), self.paths)
-        return TrainConfig(
-            sequences=[str(p) for p in train_paths],
-            out=str(self.run_dir(model, seed, epochs)),
-            model=model,
-            split="random",
-            test_fraction=0.1,
-            val_fraction=0.1,
-            max_windows=self.max_windows,
-            epochs=epochs,
-            init_seed=seed,
-        )
+        return sb.train_config(self.root, self.runs, self.scene, self.spec(model, seed, epochs))
 
     def score(self, model: str, seed: int, epochs: int) -> dict:
         from pepnet.model import scene_benchmark as sb
@@ -610,7 +597,10 @@ def main(argv: list[str] | None = None) -> int:
         for model in models:
             for seed in range(args.seeds):
                 cfg = replace(
-                    data.config(model, seed, 1), batch_size=scale.batch_size, num_workers=args.workers
+                    data.config(model, seed, 1),
+                    batch_size=scale.batch_size,
+                    num_workers=args.workers,
+                    resume=None,  # a fresh run (below)
                 )
                 shutil.rmtree(cfg.out, ignore_errors=True)  # a fresh run: nothing of an earlier call's
                 done = train_epochs(cfg, args.device, math.inf, logs / f"{run_name(model, seed)}.log")

@@ -274,19 +274,14 @@ def score_filter(result: dict, run_dir: str | Path, **params: float) -> dict:
     return _filtered(held, [preds[h.name] for h in held], **params)
 
 
-def run(root: str | Path, out: str | Path, scene: str, spec: RunSpec, threads: int | None = None) -> dict:
-    """Train spec's model on the scene's first K paths (resumable) and score it on the held-out paths:
-    OUT/<scene>/<spec.name>/ holds the checkpoints, history.json and scene.json (the scores)."""
-    from pepnet.model.evaluate import evaluate
-    from pepnet.model.train import TrainConfig, train
+def train_config(root: str | Path, out: str | Path, scene: str, spec: RunSpec, threads: int | None = None):
+    """The TrainConfig of one run: spec's model on the scene's first K paths, OUT/<scene>/<spec.name>/,
+    resumed from its last.pt when there is one."""
+    from pepnet.model.train import TrainConfig
 
-    scene_spec = get_scene(scene)
-    train_paths, _ = scene_paths(root, scene_spec, spec.paths)
+    train_paths, _ = scene_paths(root, get_scene(scene), spec.paths)
     run_dir = Path(out) / scene / spec.name
-    result_path = run_dir / "scene.json"
-    if result_path.is_file():
-        return json.loads(result_path.read_text())
-    cfg = TrainConfig(
+    return TrainConfig(
         sequences=[str(p) for p in train_paths],
         out=str(run_dir),
         model=spec.model,
@@ -301,6 +296,19 @@ def run(root: str | Path, out: str | Path, scene: str, spec: RunSpec, threads: i
         threads=threads,
         resume=str(run_dir / "last.pt") if (run_dir / "last.pt").is_file() else None,
     )
+
+
+def run(root: str | Path, out: str | Path, scene: str, spec: RunSpec, threads: int | None = None) -> dict:
+    """Train spec's model on the scene's first K paths (resumable) and score it on the held-out paths:
+    OUT/<scene>/<spec.name>/ holds the checkpoints, history.json and scene.json (the scores)."""
+    from pepnet.model.evaluate import evaluate
+    from pepnet.model.train import train
+
+    run_dir = Path(out) / scene / spec.name
+    result_path = run_dir / "scene.json"
+    if result_path.is_file():
+        return json.loads(result_path.read_text())
+    cfg = train_config(root, out, scene, spec, threads)
     train(cfg)
     interpolation = evaluate(run_dir / "best.pt", run_dir / "interpolation", plots=False)["mean"]
     result = {"scene": scene, "run": spec.name, "spec": asdict(spec), "interpolation": interpolation}
