@@ -326,16 +326,16 @@ def score(root: str | Path, checkpoint: str | Path, scene: str, keep: str | Path
     num_points = load_checkpoint(checkpoint).data_summary["num_points"]  # the windows it was trained on
     held = held_out_windows(held_paths, num_points)
     preds = predict_held_out(checkpoint, held)
-    result = {
-        "held_out": {h.name: errors_of(p, h.labels).summary() for h, p in zip(held, preds, strict=True)},
+    per_path = {h.name: errors_of(p, h.labels).summary() for h, p in zip(held, preds, strict=True)}
+    if keep:
+        np.savez_compressed(keep, allow_pickle=False, **{h.name: p for h, p in zip(held, preds, strict=True)})
+    return {
+        "held_out": per_path,
         "held_out_paths": {h.name: str(p) for h, p in zip(held, held_paths, strict=True)},
         "jitter": {h.name: jitter(p, h.labels) for h, p in zip(held, preds, strict=True)},
+        "mean": mean_of_medians(per_path),
+        "filtered": _filtered(held, preds),
     }
-    result["mean"] = mean_of_medians(result["held_out"])
-    if keep:
-        np.savez_compressed(keep, **{h.name: p for h, p in zip(held, preds, strict=True)})
-    result["filtered"] = _filtered(held, preds)
-    return result
 
 
 def references(root: str | Path, out: str | Path, scene: str, paths: int) -> dict:

@@ -128,7 +128,8 @@ def simulate(
         model = EventModel(
             c_on=c_on, c_off=c_off, sigma=sigma, refractory_us=refractory_us, noise_hz=noise_hz
         )
-        options = {"depth": depth, "speedup": speedup, "max_step_px": max_step_px, "distortion": distortion}
+        options: dict[str, float | int | None] = {"depth": depth, "speedup": speedup}
+        options |= {"max_step_px": max_step_px, "distortion": distortion}
         options |= {"scene_seed": scene_seed, "motion_seed": motion_seed, "noise_seed": noise_seed}
         path = simulate_sequence(
             out, scene, motion, duration, seed, progress=progress, events=model, **options
