@@ -2,7 +2,7 @@
 tests and builds the docs' example against an installed copy) against real servers started here: its
 gtest suite against a ServerThread (onnxruntime's poses on the same windows), the example programs
 streaming a fixture file (the poses the Python SDK gets), and its session through SIGTERM and SIGKILL
-of the servers mid-stream of 2,000 windows (the choreography of tests/test_client_resume.py)."""
+of the servers mid-stream of 300 windows (the choreography of tests/test_client_resume.py)."""
 
 from __future__ import annotations
 
@@ -92,7 +92,7 @@ def test_docs_example_built_against_the_installed_sdk_streams_a_file(server):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)  # 2,000 windows through the model on a loaded machine
+@pytest.mark.timeout(600)
 def test_cpp_session_sigterm_and_sigkill_mid_stream(tmp_path: Path):
     windows = write_windows(tmp_path / "windows.json", real_windows())
     stats = drive_external_session([str(DRIVER)], Path(windows))["stats"]

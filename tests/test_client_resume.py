@@ -1,5 +1,5 @@
 """The Python SDK's resumable streams against real `pepnet serve` processes: a server drained by SIGTERM
-and another killed by SIGKILL in the middle of one stream of 2,000 windows, the first restarted on its
+and another killed by SIGKILL in the middle of one stream of 300 windows, the first restarted on its
 port; every window answered exactly once, in order, with onnxruntime's pose. Then backpressure, the
 "latest" policy, deadlines and given-up windows, the caller's exceptions, and leaving a stream early."""
 
@@ -20,7 +20,10 @@ from client_support import CLIENTS, Server, stream_windows
 from pepnet_client import Backoff, Pose, PoseClient, PoseError, StreamSession, Window
 from server_support import ServerThread, metric, real_windows
 
-COUNT = 2000
+# Each server's part of the stream is more than a session's 32 windows in flight: A's drain answers
+# what A had read, B has a full window in flight when it dies (the resends), and what is left after
+# the restart (100) holds the resends and windows that only the restarted A sees.
+TERM_AT, KILL_AT, COUNT = 100, 200, 300
 NODE = shutil.which("node")
 DRIVER = CLIENTS / "typescript" / "dist" / "test" / "resume-driver.js"
 
@@ -34,8 +37,8 @@ def pose_row(p: Pose) -> list[float]:
 
 
 class KillAndRestart:
-    """The choreography of both SDKs' tests: two servers A and B; after 500 answers A gets SIGTERM
-    (it drains: answers what it read, ends the stream); after 1,200 (B is serving the stream now)
+    """The choreography of the SDKs' tests: two servers A and B; after TERM_AT answers A gets SIGTERM
+    (it drains: answers what it read, ends the stream); after KILL_AT (B is serving the stream now)
     B gets SIGKILL and A is started again on its ports."""
 
     def __init__(self) -> None:
@@ -47,9 +50,9 @@ class KillAndRestart:
     def on_answer(self, answered: int) -> None:
         a, b = self.a.process, self.b.process
         assert a is not None and b is not None
-        if answered == 500:
+        if answered == TERM_AT:
             a.proc.send_signal(signal.SIGTERM)
-        if answered == 1200:
+        if answered == KILL_AT:
             assert a.proc.wait(30) == 0  # the drained server exited cleanly
             b.proc.kill()
             self.a.start(wait=False)
@@ -64,7 +67,7 @@ class KillAndRestart:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)  # 75 s at load 4, 408 s at load 7: 2,000 windows through the model
+@pytest.mark.timeout(600)
 def test_sigterm_and_sigkill_mid_stream_every_window_answered_exactly_once():
     events, expected = stream_windows(COUNT)
     windows = as_windows(events)
@@ -105,7 +108,7 @@ def test_sigterm_and_sigkill_mid_stream_every_window_answered_exactly_once():
     NODE is None or not DRIVER.is_file(), reason="node or the built TypeScript SDK is missing"
 )
 @pytest.mark.slow
-@pytest.mark.timeout(1500)
+@pytest.mark.timeout(600)
 def test_typescript_session_sigterm_and_sigkill_mid_stream(tmp_path: Path):
     from server_support import real_windows as distinct
 
