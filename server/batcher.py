@@ -5,6 +5,15 @@ waited `max_delay_s`; while one batch computes (in a worker thread: onnxruntime
 releases the GIL) the next one fills. The queue is bounded: a submit that does
 not fit is refused at once. Windows whose deadline passed, or whose caller gave
 up, are dropped before they cost compute.
+
+Batches are filled fairly: each source (a unary request, or one stream) has its
+own queue; a batch takes turns from unary requests and from streams by
+alternation, and within each kind source after source (a request's turn: as
+many of its windows as fit; a stream's: one window). A request therefore waits
+for at most the batch computing, whatever the other clients have queued. Streams
+may fill at most `stream_share` of the queue, so unary calls always find room:
+a stream takes a place (`stream_place`) before it reads a window, and the place
+is free again when the window leaves the queue.
 """
 
 from __future__ import annotations
@@ -13,7 +22,7 @@ import asyncio
 import logging
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -33,6 +42,7 @@ class _Item:
     deadline: float  # loop time
     enqueued: float  # loop time
     future: asyncio.Future[Result]
+    from_stream: bool
 
 
 class Batcher:
@@ -43,35 +53,62 @@ class Batcher:
         max_batch: int,
         max_delay_s: float,
         queue_size: int,
+        stream_share: float = 0.5,
     ):
         self._run_model = run
         self._metrics = metrics
         self.max_batch, self.max_delay_s, self.queue_size = max_batch, max_delay_s, queue_size
-        self._queue: deque[_Item] = deque()
+        self.stream_places = max(1, int(queue_size * stream_share))  # windows streams may queue
+        self._places = asyncio.Semaphore(self.stream_places)
+        # the sources with windows queued, in turn order: unary requests, and streams
+        self._requests: dict[Hashable, deque[_Item]] = {}
+        self._streams: dict[Hashable, deque[_Item]] = {}
+        self._queued = 0
         self._wake = asyncio.Event()
         self._closing = False
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pepnet-onnxruntime")
         self._worker = asyncio.get_running_loop().create_task(self._work(), name="pepnet-batcher")
 
-    def submit(self, points: list[npt.NDArray[np.float32]], deadline: float) -> list[asyncio.Future[Result]]:
-        """Queue windows (all or none); their futures resolve in the order given."""
+    def submit(
+        self, points: list[npt.NDArray[np.float32]], deadline: float, stream: Hashable | None = None
+    ) -> list[asyncio.Future[Result]]:
+        """Queue windows (all or none); their futures resolve in the order given. `stream`: the
+        stream they come from (its windows share one turn; each one uses a place the stream took);
+        None: a request of its own."""
         if self._closing:
             raise ServeError("not_ready", "server: shutting down, no new windows are accepted")
-        if len(self._queue) + len(points) > self.queue_size:
+        if self._queued + len(points) > self.queue_size:
             raise ServeError(
                 "queue_full",
-                f"server: the queue holds {len(self._queue)} of {self.queue_size} windows; retry later",
+                f"server: the queue holds {self._queued} of {self.queue_size} windows; retry later",
             )
         loop = asyncio.get_running_loop()
         now = loop.time()
+        queue = (
+            self._requests.setdefault(object(), deque())
+            if stream is None
+            else self._streams.setdefault(stream, deque())
+        )
         futures = []
         for p in points:
-            item = _Item(p, deadline, now, loop.create_future())
-            self._queue.append(item)
+            item = _Item(p, deadline, now, loop.create_future(), stream is not None)
+            queue.append(item)
             futures.append(item.future)
-        self._metrics.queue_depth.set(len(self._queue))
+        self._count(len(points))
         self._wake.set()
         return futures
+
+    async def stream_place(self) -> None:
+        """A place in the streams' part of the queue, for the window a stream reads next."""
+        await self._places.acquire()
+
+    def give_place(self) -> None:
+        """A place a stream took and does not use (its window was refused, or never came)."""
+        self._places.release()
+
+    def _count(self, queued: int) -> None:
+        self._queued += queued
+        self._metrics.queue_depth.set(self._queued)
 
     async def close(self) -> None:
         """Refuse new windows, answer the queued ones, stop the worker."""
@@ -83,13 +120,14 @@ class Batcher:
     async def _work(self) -> None:
         loop = asyncio.get_running_loop()
         while True:
-            while not self._queue:
+            while not self._queued:
                 if self._closing:
                     return
                 self._wake.clear()
                 await self._wake.wait()
-            close_at = self._queue[0].enqueued + self.max_delay_s
-            while len(self._queue) < self.max_batch and not self._closing:
+            sources = (*self._requests.values(), *self._streams.values())
+            close_at = min(q[0].enqueued for q in sources) + self.max_delay_s
+            while self._queued < self.max_batch and not self._closing:
                 remaining = close_at - loop.time()
                 if remaining <= 0:
                     break
@@ -103,16 +141,33 @@ class Batcher:
                 await self._compute(batch)
 
     def _take(self, now: float) -> list[_Item]:
+        """Up to max_batch windows, in turns: a request's, a stream's, a request's... (one kind alone
+        when the other has none queued); a source's next turn comes after the others' of its kind."""
         batch: list[_Item] = []
-        while self._queue and len(batch) < self.max_batch:
-            item = self._queue.popleft()
-            if item.future.done():  # the caller gave up
-                continue
-            if item.deadline <= now:
-                item.future.set_exception(ServeError("deadline", "server: the deadline passed while queued"))
-                continue
-            batch.append(item)
-        self._metrics.queue_depth.set(len(self._queue))
+        taken = 0
+        requests_turn = True
+        while (self._requests or self._streams) and len(batch) < self.max_batch:
+            requests_turn = (requests_turn and bool(self._requests)) or not self._streams
+            ring = self._requests if requests_turn else self._streams
+            requests_turn = not requests_turn
+            source, queue = next(iter(ring.items()))
+            del ring[source]
+            while queue and len(batch) < self.max_batch:
+                item = queue.popleft()
+                taken += 1
+                if item.future.done():  # the caller gave up
+                    pass
+                elif item.deadline <= now:
+                    passed = ServeError("deadline", "server: the deadline passed while queued")
+                    item.future.set_exception(passed)
+                else:
+                    batch.append(item)
+                if item.from_stream:
+                    self._places.release()
+                    break
+            if queue:
+                ring[source] = queue  # to the back of the turn order
+        self._count(-taken)
         return batch
 
     async def _compute(self, batch: list[_Item]) -> None:

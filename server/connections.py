@@ -1,11 +1,19 @@
-"""The REST door's connection limits, below the ASGI app: a cap on open connections and a time limit
-on a request's headers (uvicorn has neither; a silent or slowloris connection would hold its file
-descriptor for ever). Keep-alive idle time is uvicorn's own `timeout_keep_alive`; the body's time
-limit is the app's (httputil.read_body).
+"""The REST door's connection limits, below the ASGI app: a cap on open connections, a cap per client
+address, a time limit on a request's headers (uvicorn has none of them; a silent or slowloris
+connection would hold its file descriptor for ever), and a few connections kept for health checks and
+metrics. Keep-alive idle time is uvicorn's own `timeout_keep_alive`; the body's time limit is the
+app's (httputil.read_body).
 
 Answers written here (the parser's 400s too) are JSON like every other.
-A connection over the cap gets a JSON 503 (`too_many_connections`, Retry-After) and is closed at
+A connection over a cap gets a JSON 503 (`too_many_connections`, Retry-After) and is closed at
 once; the refusals are counted, and logged at most once per `LOG_EVERY_S` with their count.
+While the door is full, `probe_connections` more are taken for the probe paths only (health,
+readiness, metrics) with a short header time limit, so that an orchestrator never kills a server
+that is only busy. A request answered before its body has arrived (408, 413, 401, ...) ends its
+connection: the client is told (end of stream) at once, and the connection closes after
+`LINGER_S` whether the client goes on sending or not, so a trickled body cannot keep its place.
+
+This subclasses uvicorn's httptools protocol (internals: pyproject.toml bounds uvicorn's version).
 """
 
 from __future__ import annotations
@@ -24,6 +32,9 @@ from pepnet.server.metrics import Metrics
 
 log = logging.getLogger("pepnet.server")
 LOG_EVERY_S = 10.0
+PROBE_HEADER_TIMEOUT_S = 1.0  # a probe sends its request at once; an idle socket in its place goes soon
+LINGER_S = 1.0  # after an answer that ends the connection: for the answer to reach the client first
+PROBE_PATHS = {b"/v2/health/live", b"/v2/health/ready", b"/metrics"}
 
 
 def _answer(err: ServeError, headers: str = "") -> bytes:
@@ -55,37 +66,84 @@ class Refusals:
             self.unlogged, self.logged_at = 0, now
 
 
-def limited_protocol(metrics: Metrics, max_connections: int, header_timeout_s: float) -> type[Any]:
-    """uvicorn's httptools protocol with the cap and the header time limit (`Config(http=...)`)."""
+def limited_protocol(
+    metrics: Metrics,
+    max_connections: int,
+    per_client: int,
+    probe_connections: int,
+    header_timeout_s: float,
+) -> type[Any]:
+    """uvicorn's httptools protocol with the caps and the header time limit (`Config(http=...)`)."""
     refusals = Refusals(metrics, max_connections)
+    retry = "retry-after: 1\r\n"
     full = _answer(
         ServeError(
             "too_many_connections",
             f"server: all {max_connections} REST connections are open; retry later",
         ),
-        "retry-after: 1\r\n",
+        retry,
+    )
+    only_probes = _answer(
+        ServeError(
+            "too_many_connections",
+            f"server: all {max_connections} REST connections are open (the ones kept for health "
+            "checks answer only health, readiness and metrics); retry later",
+        ),
+        retry,
     )
     slow = _answer(ServeError("timeout", f"headers: not received within {header_timeout_s:g} s", "headers"))
+    clients: dict[str, int] = {}  # open connections per client address
+
+    def refuse(transport: asyncio.Transport, answer: bytes) -> None:
+        transport.write(answer)
+        transport.close()
+        refusals.refused()
 
     class LimitedProtocol(HttpToolsProtocol):
         _refused = False
+        _probe_only = False  # taken over the cap: for the probe paths only
+        _turned_away = False  # a probe-only connection that asked for another path
+        _lingering = False
+        _address = ""
         _header_timer: asyncio.TimerHandle | None = None
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-            if len(self.connections) >= max_connections:
+            peer = transport.get_extra_info("peername")
+            address = str(peer[0]) if isinstance(peer, tuple) else ""
+            open_ = len(self.connections)
+            if open_ >= max_connections + probe_connections or clients.get(address, 0) >= per_client:
                 self._refused, self.transport = True, transport
-                transport.write(full)
-                transport.close()
-                refusals.refused()
+                many = (
+                    full
+                    if open_ >= max_connections
+                    else _answer(
+                        ServeError(
+                            "too_many_connections",
+                            f"server: all {per_client} REST connections a client address may open "
+                            f"are open from {address}; retry later",
+                        ),
+                        retry,
+                    )
+                )
+                refuse(transport, many)
                 return
+            self._address, self._probe_only = address, open_ >= max_connections
+            clients[address] = clients.get(address, 0) + 1
             super().connection_made(transport)
             self._arm()
 
         def connection_lost(self, exc: Exception | None) -> None:
             if self._refused:
                 return
+            left = clients.pop(self._address) - 1
+            if left:
+                clients[self._address] = left
             self._disarm()
             super().connection_lost(exc)
+
+        def data_received(self, data: bytes) -> None:
+            if not self._lingering:  # after an early answer: what the client still sends is dropped
+                super().data_received(data)
 
         def send_400_response(self, msg: str) -> None:  # uvicorn's is text/plain
             self.transport.write(_answer(ServeError("malformed", f"request: {msg}", "request")))
@@ -97,11 +155,33 @@ def limited_protocol(metrics: Metrics, max_connections: int, header_timeout_s: f
 
         def on_headers_complete(self) -> None:
             self._disarm()
+            if self._probe_only and self.url.partition(b"?")[0] not in PROBE_PATHS:
+                self._turned_away = True
+                refuse(self.transport, only_probes)
+                return
             super().on_headers_complete()
+
+        def on_body(self, body: bytes) -> None:
+            if not self._turned_away:
+                super().on_body(body)
+
+        def on_message_complete(self) -> None:
+            if not self._turned_away:
+                super().on_message_complete()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            if self.cycle is not None and self.cycle.more_body and not self.transport.is_closing():
+                # answered before the body arrived: the rest of it would be read as the next request
+                self._lingering = True
+                if self.transport.can_write_eof():
+                    self.transport.write_eof()
+                self.loop.call_later(LINGER_S, self.transport.close)
 
         def _arm(self) -> None:
             self._disarm()
-            self._header_timer = self.loop.call_later(header_timeout_s, self._too_slow)
+            limit = min(header_timeout_s, PROBE_HEADER_TIMEOUT_S) if self._probe_only else header_timeout_s
+            self._header_timer = self.loop.call_later(limit, self._too_slow)
 
         def _disarm(self) -> None:
             if self._header_timer is not None:

@@ -6,7 +6,7 @@ import asyncio
 import enum
 import json
 import logging
-from collections.abc import Awaitable, Callable, Iterator, Sequence
+from collections.abc import Awaitable, Callable, Hashable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import TypeVar
@@ -161,17 +161,20 @@ class Engine:
         longest = self.settings.request_timeout_s
         return asyncio.get_running_loop().time() + (longest if timeout_s is None else min(timeout_s, longest))
 
-    def submit(self, windows: Sequence[Window], deadline: float) -> list[asyncio.Future[Result]]:
-        """Sample the windows to N by the shared rule and queue them (all or none)."""
+    def submit(
+        self, windows: Sequence[Window], deadline: float, stream: Hashable | None = None
+    ) -> list[asyncio.Future[Result]]:
+        """Sample the windows to N by the shared rule and queue them (all or none); `stream`: the
+        stream they come from (Batcher.submit)."""
         points = [relative_points(w.t, w.x, w.y, self.limits.num_points) for w in windows]
-        return self.submit_points(points, deadline)
+        return self.submit_points(points, deadline, stream)
 
     def submit_points(
-        self, points: list[npt.NDArray[np.float32]], deadline: float
+        self, points: list[npt.NDArray[np.float32]], deadline: float, stream: Hashable | None = None
     ) -> list[asyncio.Future[Result]]:
         if self.batcher is None or self.state is State.STOPPED:
             raise ServeError("not_ready", f"server: the model is not ready ({self.state.value})")
-        return self.batcher.submit(points, deadline)
+        return self.batcher.submit(points, deadline, stream)
 
     async def predict(self, windows: Sequence[Window], deadline: float) -> list[Result]:
         return await wait_all(self.submit(windows, deadline), deadline)

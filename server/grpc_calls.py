@@ -56,8 +56,8 @@ class Malformed:
     """What a message that does not parse, or is over the limit, becomes, so that the handler
     answers with our status and reason (gRPC itself would answer INTERNAL without a reason)."""
 
-    def __init__(self, error: ServeError):
-        self.error = error
+    def __init__(self, error: ServeError, size: int):
+        self.error, self.size = error, size  # size: the bytes read, which its error answer stands for
 
 
 def receive_limit(limit: int) -> int:
@@ -77,12 +77,14 @@ def lenient(request_type: Any, limit: int) -> Callable[[bytes], Any]:
             return Malformed(
                 ServeError(
                     "too_large", f"message: {len(raw)} bytes is over the limit of {limit} bytes", "message"
-                )
+                ),
+                len(raw),
             )
         try:
             return request_type.FromString(raw)
         except DecodeError as err:
-            return Malformed(ServeError("malformed", f"message: not a serialized {name} ({err})", "message"))
+            error = ServeError("malformed", f"message: not a serialized {name} ({err})", "message")
+            return Malformed(error, len(raw))
 
     return parse
 

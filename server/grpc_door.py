@@ -1,11 +1,18 @@
 """The gRPC front door (grpc.aio): PoseService, grpc.health.v1, reflection, bearer token.
 
-StreamPoses keeps at most `stream_max_in_flight` windows of a stream read and
-unanswered; at that count it stops reading, so HTTP/2 flow control pushes back
-on the client. A client that stops reading poses therefore stops the server
-reading its windows: the server's memory per stream stays bounded. When the
-server drains, each stream stops reading, answers every window it has read, and
-ends with UNAVAILABLE.
+StreamPoses reads a stream's next window only while the stream's answers not yet
+written number fewer than `stream_max_in_flight`, hold less than its share of
+the memory budget (every window read counts, refused ones too, until its answer
+is written), and fewer than READY_MAX of them are ready and waiting to be
+written; and while the streams' part of the batcher's queue has room. An answer
+waits to be written when the client does not read: its HTTP/2 flow-control
+window is full. So a client that stops reading poses stops the server reading
+its windows (flow control then pushes back on it), and its windows take no more
+of the budget, the queue or the batches; until then it takes its turn in the
+batches like any other client (the batcher fills them in turns, one window per
+stream). When the server drains, each stream stops reading, answers
+every window it has read (those the grace period cuts off with `not_ready`),
+and ends with UNAVAILABLE and the count.
 """
 
 from __future__ import annotations
@@ -28,11 +35,13 @@ from pepnet.server.grpc_calls import Malformed, lenient, receive_limit, refuse_m
 from pepnet.server.model import Result
 from pepnet.server.proto_gen import pose_service_pb2 as pb
 from pepnet.server.proto_gen import pose_service_pb2_grpc as pb_grpc
+from pepnet.server.settings import ServerSettings
 from pepnet.server.smoothing import stream_filter
 from pepnet.server.validation import require_model
 
 log = logging.getLogger("pepnet.server")
 SERVICE = pb.DESCRIPTOR.services_by_name["PoseService"].full_name
+READY_MAX = 2  # answers ready and not written at which a stream stops reading: its client is behind
 HEALTH_METHODS = {
     "/grpc.health.v1.Health/Check",
     "/grpc.health.v1.Health/Watch",
@@ -40,10 +49,30 @@ HEALTH_METHODS = {
 }
 
 
+# after the grace period, the time streams have to write their last answers and their status
+# before grpc cancels what is left (the drain's `server.stop` waits this much longer)
+WRITE_MARGIN_S = 1.0
+
+
+def cutoff_s(settings: ServerSettings) -> float:
+    """When, after the drain starts, streams answer their windows still computing with `not_ready`:
+    at the end of the grace period."""
+    return settings.shutdown_delay_s + settings.grace_period_s
+
+
 class PoseServicer(pb_grpc.PoseServiceServicer):
     def __init__(self, engine: Engine):
         self.engine = engine
-        self.streams = 0  # StreamPoses calls open
+        self.streams: set[_Stream] = set()  # StreamPoses calls open
+        engine.watchers.append(self._follow)
+
+    async def _follow(self, state: State) -> None:
+        if state is State.DRAINING:
+            asyncio.get_running_loop().call_later(cutoff_s(self.engine.settings), self._cut_off)
+
+    def _cut_off(self) -> None:
+        for stream in self.streams:
+            stream.cut_off()
 
     async def Predict(
         self, request: pb.PredictRequest, context: grpc.aio.ServicerContext
@@ -75,7 +104,7 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
     ) -> AsyncIterator[pb.StreamPosesResponse]:
         call = await start(self.engine.core, "StreamPoses", context)
         s, m = self.engine.settings, self.engine.metrics
-        if self.streams >= s.grpc_max_streams:
+        if len(self.streams) >= s.grpc_max_streams:
             err = call.fail(
                 ServeError(
                     "too_many_streams", f"server: all {s.grpc_max_streams} streams are open; retry later"
@@ -89,8 +118,8 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
             err = call.fail(exc)
             call.finish(err.grpc_status.name)
             await context.abort(err.grpc_status, err.message, err.trailers())
-        self.streams += 1
         stream = _Stream(self.engine, call, request_iterator, context)
+        self.streams.add(stream)
         m.open_streams.inc()
         failed: ServeError | None = None
         status = "OK"
@@ -100,10 +129,7 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
             if stream.drained:
                 status = "UNAVAILABLE"
                 context.set_code(grpc.StatusCode.UNAVAILABLE)
-                context.set_details(
-                    f"server: shutting down; all {stream.read} windows read were answered, "
-                    "send later windows to another server"
-                )
+                context.set_details(stream.drain_details())
         except asyncio.CancelledError:
             status = "CANCELLED"
             raise
@@ -111,7 +137,7 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
             failed = call.fail(exc)
             status = failed.grpc_status.name
         finally:
-            self.streams -= 1
+            self.streams.discard(stream)
             m.open_streams.dec()
             await stream.close()
             call.finish(status, windows_read=stream.read)
@@ -122,15 +148,28 @@ class PoseServicer(pb_grpc.PoseServiceServicer):
 @dataclass
 class _Read:
     """A window a stream has read: what its answer needs (not its events: they are sampled to N and
-    dropped at once, so a client that does not read its poses pins little memory), and its size in
-    the memory budget until the answer is written."""
+    dropped at once), its bytes in the memory budget (0 when refused), and the bytes it counts
+    against the stream's share until its answer is written (what was read, refused or not)."""
 
     seq: int
     size: int
+    held: int
     timestamp_us: int = 0
     future: asyncio.Future[Result] | None = None
     deadline: float = 0.0
     error: ServeError | None = None
+    ready: bool = False  # its answer is ready to be written
+    released: bool = False  # its answer is written, or the call is over
+
+
+async def _first(*waits: Awaitable[Any]) -> None:
+    """Returns when the first of the waits is done; the others are cancelled."""
+    tasks = [asyncio.ensure_future(w) for w in waits]
+    try:
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for task in tasks:
+            task.cancel()
 
 
 class _Stream:
@@ -144,21 +183,29 @@ class _Stream:
         context: grpc.aio.ServicerContext,
     ):
         self.engine, self.call, self.context = engine, call, context
+        # the bytes it may hold: all streams together, the whole budget
+        self.share = engine.settings.memory_budget_bytes // engine.settings.grpc_max_streams
         self.requests = requests.__aiter__()
-        self.slots = asyncio.Semaphore(engine.settings.stream_max_in_flight)
-        self.pending: deque[_Read] = deque()
+        self.pending: deque[_Read] = deque()  # read, not yet being answered
+        self.answering: _Read | None = None  # its answer is awaited or being written
+        self.unanswered = 0  # windows read whose answers are not written
+        self.ready = 0  # of those, the answers ready (a pose or an error) and waiting to be written
+        self.held = 0  # their bytes
+        self.freed = asyncio.Event()  # an answer was written
         self.changed = asyncio.Event()
         self.reading = False  # the reader waits for the next window (none of it is ours yet)
         self.finished = False  # the client closed its side, or the reader stopped
         self.drained = False
         self.read = 0
+        self.cut = 0  # windows answered `not_ready` because the grace period ended
+        self.place = False  # a place in the batcher's queue is taken for the next window
         self.reader = asyncio.get_running_loop().create_task(self._read())
 
     async def _read(self) -> None:
         engine = self.engine
         try:
             while True:
-                await self.slots.acquire()
+                await self._room()
                 if engine.stopping.is_set():
                     self.drained = True
                     return
@@ -171,19 +218,48 @@ class _Stream:
                     self.reading = False
                 # From here to the append nothing awaits: a window read is a window answered.
                 self.read += 1
-                self.pending.append(self._take(request))
+                read = self._take(request)
+                self.unanswered += 1
+                self.held += read.held
+                if read.future is None:
+                    self._mark_ready(read)
+                else:
+                    read.future.add_done_callback(lambda _, read=read: self._mark_ready(read))
+                self.pending.append(read)
                 engine.metrics.stream_in_flight.inc()
                 self.changed.set()
         finally:
+            self._give_place()
             self.finished = True
             self.changed.set()
+
+    async def _room(self) -> None:
+        """Returns when this stream may read another window (with a place in the batcher's queue
+        taken for it), or when the server stops."""
+        engine, limit = self.engine, self.engine.settings.stream_max_in_flight
+        stopping = engine.stopping
+        while not stopping.is_set():
+            if self.unanswered >= limit or self.held >= self.share or self.ready >= READY_MAX:
+                self.freed.clear()
+                await _first(self.freed.wait(), stopping.wait())
+            elif engine.batcher is None or self.place:  # not ready: the window is refused anyway
+                return
+            else:
+                place = asyncio.ensure_future(engine.batcher.stream_place())
+                await _first(place, stopping.wait())
+                self.place = place.done() and not place.cancelled()
+
+    def _give_place(self) -> None:
+        if self.place and self.engine.batcher is not None:
+            self.engine.batcher.give_place()
+        self.place = False
 
     def _take(self, request: pb.StreamPosesRequest | Malformed) -> _Read:
         engine = self.engine
         if isinstance(request, Malformed):
-            return _Read(0, 0, error=request.error)
+            return _Read(0, 0, request.size, error=request.error)
         w = request.window
-        read = _Read(w.seq, 0)
+        read = _Read(w.seq, 0, request.ByteSize())
         try:
             size = len(w.t) + len(w.x) + len(w.y) + len(w.p)
             engine.budget.take(size)
@@ -193,21 +269,39 @@ class _Stream:
                 window.timestamp_us,
                 engine.deadline(self.context.time_remaining()),
             )
-            (read.future,) = engine.submit([window], read.deadline)
+            (read.future,) = engine.submit([window], read.deadline, stream=self)
+            self.place = False  # the window has it until it leaves the queue
         except ServeError as err:
             # without its traceback: its frames hold the message, and the error lives on in `read`
             read.error = err.with_traceback(None)
         return read
+
+    def cut_off(self) -> None:
+        """The grace period is ending: windows still computing are answered `not_ready`."""
+        for read in (self.answering, *self.pending):
+            if read is not None and read.future is not None and not read.future.done():
+                read.future.set_exception(
+                    ServeError("not_ready", "server: shutting down; the grace period ended first")
+                )
+                self.cut += 1
+
+    def drain_details(self) -> str:
+        cut = f" ({self.cut} of them not_ready: the grace period ended first)" if self.cut else ""
+        return (
+            f"server: shutting down; all {self.read} windows read were answered{cut}, "
+            "send later windows to another server"
+        )
 
     async def responses(self) -> AsyncIterator[pb.StreamPosesResponse]:
         stopping = asyncio.get_running_loop().create_task(self.engine.stopping.wait())
         try:
             while True:
                 if self.pending:
-                    read = self.pending.popleft()
+                    read = self.answering = self.pending.popleft()
                     try:
                         yield await self._answer(read)
                     finally:  # written (or the call is over): the window's memory is free again
+                        self.answering = None
                         self._release(read)
                     continue
                 if self.finished:
@@ -244,17 +338,26 @@ class _Stream:
             )
         )
 
+    def _mark_ready(self, read: _Read) -> None:
+        if not read.released:
+            read.ready = True
+            self.ready += 1
+
     def _release(self, read: _Read) -> None:
         self.engine.budget.give(read.size)
         self.engine.metrics.stream_in_flight.dec()
-        self.slots.release()
+        read.released = True
+        self.unanswered -= 1
+        self.ready -= read.ready
+        self.held -= read.held
+        self.freed.set()
 
     async def close(self) -> None:
         self.reader.cancel()
         await asyncio.gather(self.reader, return_exceptions=True)
         for read in self.pending:  # only when the call was cancelled: nobody left to answer
-            if read.future is not None:
-                read.future.cancel()
+            if read.future is not None and not read.future.cancel() and not read.future.cancelled():
+                read.future.exception()  # done: an error (the grace period's) is not lost in the log
             self._release(read)
         self.pending.clear()
 

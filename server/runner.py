@@ -4,7 +4,9 @@ model while health says NOT_SERVING, and on SIGTERM drain without dropping accep
 Shutdown, in order: readiness false (REST 503, gRPC health NOT_SERVING); after
 `shutdown_delay_s` the doors stop taking new requests and streams stop reading;
 in-flight requests and the windows that streams have read are answered within
-`grace_period_s`; the batcher answers what is queued; exit 0.
+`grace_period_s` (windows still computing then are answered `not_ready`, and
+streams have WRITE_MARGIN_S more to write them and their status); the batcher
+answers what is queued; exit 0.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import asyncio
 import contextlib
 import logging
 import os
+import resource
 import signal
 import socket
 from collections.abc import Iterator
@@ -24,7 +27,7 @@ from pepnet.server import logs
 from pepnet.server.connections import limited_protocol
 from pepnet.server.core import PortError, ServeError
 from pepnet.server.engine import Engine, State
-from pepnet.server.grpc_door import create_grpc_server
+from pepnet.server.grpc_door import WRITE_MARGIN_S, create_grpc_server
 from pepnet.server.model import ModelError
 from pepnet.server.rest import Gate, create_app
 from pepnet.server.settings import ServerSettings
@@ -32,6 +35,42 @@ from pepnet.server.settings import ServerSettings
 log = logging.getLogger("pepnet.server")
 EXIT_CONFIG = 2  # the model file or a setting is unusable
 EXIT_PORT = 3  # a door cannot listen (the port is taken)
+SPARE_FILES = 128  # file descriptors kept for what is not a connection: the model, listeners, workers, logs
+
+
+def raise_file_limit() -> int:
+    """Raise the soft limit on open files to the hard one (as nginx's worker_rlimit_nofile and Go's
+    runtime do: the soft default, often 1024, would cap connections far below what the host
+    allows); the limit now."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != hard:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+            soft = hard
+        except (ValueError, OSError):  # an infinite hard limit is above the kernel's nr_open
+            pass
+    return soft
+
+
+def fit_to_file_limit(settings: ServerSettings, limit: int) -> ServerSettings:
+    """The settings with both doors' connection caps lowered, in proportion, where together (with the
+    probe connections and SPARE_FILES) they would not fit in `limit` open files: a server that runs
+    out of descriptors cannot even accept a health check."""
+    s = settings
+    room = limit - SPARE_FILES - s.http_probe_connections
+    wanted = s.http_max_connections + s.grpc_max_connections
+    if wanted <= room:
+        return s
+    scale = max(room, 2) / wanted
+    caps = {
+        "http_max_connections": max(1, int(s.http_max_connections * scale)),
+        "grpc_max_connections": max(1, int(s.grpc_max_connections * scale)),
+    }
+    log.warning(
+        "connection caps lowered to fit the file limit",
+        extra={"file_limit": limit, **caps, "asked": wanted},
+    )
+    return s.model_copy(update=caps)
 
 
 class _Uvicorn(uvicorn.Server):
@@ -44,7 +83,8 @@ class PoseServer:
     """The engine and both doors. `start` listens, `load` makes it ready, `drain` ends it."""
 
     def __init__(self, settings: ServerSettings):
-        self.settings = settings
+        self.file_limit = raise_file_limit()
+        settings = self.settings = fit_to_file_limit(settings, self.file_limit)
         self.engine = Engine(settings)  # reads the model's metadata: a bad file fails here, no port opened
         self.http_port = self.grpc_port = 0
         self._grpc: grpc.aio.Server | None = None
@@ -62,7 +102,13 @@ class PoseServer:
             self._app,
             host="" if s.host == "::" else s.host,  # "": every address, IPv4 and IPv6, as gRPC's [::]
             port=s.http_port,
-            http=limited_protocol(self.engine.metrics, s.http_max_connections, s.header_timeout_s),
+            http=limited_protocol(
+                self.engine.metrics,
+                s.http_max_connections,
+                s.http_max_connections_per_client,
+                s.http_probe_connections,
+                s.header_timeout_s,
+            ),
             lifespan="off",
             log_config=None,
             access_log=False,
@@ -83,7 +129,15 @@ class PoseServer:
         self.http_port = self._http.servers[0].sockets[0].getsockname()[1]
         log.info(
             "listening",
-            extra={"host": s.host, "http_port": self.http_port, "grpc_port": self.grpc_port, "tls": s.tls},
+            extra={
+                "host": s.host,
+                "http_port": self.http_port,
+                "grpc_port": self.grpc_port,
+                "tls": s.tls,
+                "http_max_connections": s.http_max_connections,
+                "grpc_max_connections": s.grpc_max_connections,
+                "file_limit": self.file_limit,
+            },
         )
 
     async def load(self) -> None:
@@ -105,7 +159,7 @@ class PoseServer:
             self._http.should_exit = True
         waits = [t for t in (self._http_task,) if t is not None]
         if self._grpc is not None:
-            waits.append(asyncio.ensure_future(self._grpc.stop(s.grace_period_s)))
+            waits.append(asyncio.ensure_future(self._grpc.stop(s.grace_period_s + WRITE_MARGIN_S)))
         await asyncio.gather(*waits)
         await engine.close()
         log.info("stopped")

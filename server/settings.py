@@ -28,9 +28,18 @@ class ServerSettings(BaseSettings):
     http_port: int = Field(8000, ge=0, le=65535, description="REST port, 0 for any free one")
     grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port, 0 for any free one")
 
-    # Connections (each door has its own cap; keep both below the process's file limit, ulimit -n)
+    # Connections (each door has its own cap; at start-up the soft file limit is raised to the hard
+    # one, and caps that do not fit in it are lowered to fit)
     http_max_connections: int = Field(
-        512, ge=1, description="open REST connections; more are answered 503 and closed"
+        4096, ge=1, description="open REST connections; more are answered 503 and closed"
+    )
+    http_max_connections_per_client: int = Field(
+        256, ge=1, description="open REST connections from one client address; more are answered 503"
+    )
+    http_probe_connections: int = Field(
+        16,
+        ge=0,
+        description="REST connections over http_max_connections kept for health, readiness and metrics",
     )
     header_timeout_s: float = Field(
         10.0,
@@ -39,7 +48,7 @@ class ServerSettings(BaseSettings):
     )
     http_body_timeout_s: float = Field(30.0, gt=0, description="time a REST client has to send a body")
     http_keepalive_timeout_s: float = Field(5.0, gt=0, description="idle REST keep-alive connections close")
-    grpc_max_connections: int = Field(512, ge=1, description="open gRPC connections; more are refused")
+    grpc_max_connections: int = Field(1024, ge=1, description="open gRPC connections; more are refused")
     grpc_max_streams: int = Field(
         128, ge=1, description="open StreamPoses calls, server-wide; more are refused (RESOURCE_EXHAUSTED)"
     )

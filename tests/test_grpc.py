@@ -121,20 +121,24 @@ def test_bad_window_in_a_stream_gets_an_error_and_the_stream_goes_on(stub):
 
 
 def test_a_full_queue_has_the_same_reason_on_a_stream_as_on_predict_and_rest():
-    # queue_size 1 and a long batching delay: the second window finds the queue full
-    s = ServerThread(queue_size=1, max_queue_delay_us=300_000)
+    # queue_size 1 and a long batching delay: a Predict holds the queue, the others find it full (a
+    # stream's window has its place in the streams' half of the queue, but unary calls filled it)
+    s = ServerThread(queue_size=1, max_queue_delay_us=3_000_000)
     try:
         w = [window_message(real_windows()[i], seq=i) for i in range(3)]
         with grpc.insecure_channel(s.target) as ch:
             stub = pb_grpc.PoseServiceStub(ch)
+            holding = stub.Predict.future(pb.PredictRequest(windows=w[:1]))
+            time.sleep(0.3)
             answers = list(stub.StreamPoses(iter([pb.StreamPosesRequest(window=m) for m in w])))
             errors = [a.error for a in answers if a.HasField("error")]
             assert errors and {e.reason for e in errors} == {"queue_full"}
             with pytest.raises(grpc.RpcError) as info:
                 stub.Predict(pb.PredictRequest(windows=w))
             assert dict(info.value.trailing_metadata())["pepnet-reason"] == "queue_full"
-        reply = httpx.post(f"{s.url}/v1/poses", json=[window_json(real_windows()[i]) for i in range(2)])
-        assert reply.status_code == 429 and reply.json()["reason"] == "queue_full"
+            reply = httpx.post(f"{s.url}/v1/poses", json=[window_json(real_windows()[i]) for i in range(2)])
+            assert reply.status_code == 429 and reply.json()["reason"] == "queue_full"
+            holding.result(timeout=30)
     finally:
         s.stop()
 

@@ -36,6 +36,7 @@ TIMEOUT = 0.6  # header, body and keep-alive time limits of the `limited` server
 def limited():
     s = ServerThread(
         http_max_connections=CAP,
+        http_probe_connections=0,  # a connection over the cap is refused at once, whatever it asks
         grpc_max_connections=CAP,
         grpc_max_streams=2,
         header_timeout_s=TIMEOUT,
