@@ -34,7 +34,7 @@ official=$(sed -n 's/^ARG PYTHON_IMAGE=//p' docker/server.Dockerfile)  # buildah
 work=$(mktemp -d /var/tmp/pepnet-image.XXXXXX)  # on disk: the stand-in's root file system is large
 ctr=
 cleanup() {
-  if [ -n "$ctr" ]; then
+  if [ -n "${ctr:-}" ]; then
     buildah umount "$ctr" > /dev/null 2>&1 || true
     buildah rm "$ctr" > /dev/null 2>&1 || true
   fi
@@ -53,7 +53,7 @@ cert=$("$PY" -m pip config list 2> /dev/null | sed -n "s/^[a-z:]*\.cert='\(.*\)'
 cert=${cert:-/etc/ssl/certs/ca-certificates.crt}
 
 standin() {  # a stand-in for the python slim image, under its own name
-  local rootfs mirror ctr mnt
+  local rootfs mirror box mnt
   rootfs=$work/standin
   mirror=$(sed -n 's/^URIs: *\([^ ]*\).*/\1/p' /etc/apt/sources.list.d/debian.sources 2> /dev/null | head -n 1)
   mirror=${mirror:-http://deb.debian.org/debian}
@@ -65,13 +65,13 @@ standin() {  # a stand-in for the python slim image, under its own name
     "$rootfs"/usr/share/doc/* "$rootfs"/usr/share/man/* "$rootfs"/usr/share/locale/* "$rootfs"/usr/share/info/*
   ln -sf /usr/bin/python3 "$rootfs/usr/local/bin/python"
   ln -sf /usr/bin/pip3 "$rootfs/usr/local/bin/pip"
-  ctr=$(buildah from scratch)
-  mnt=$(buildah mount "$ctr")
+  box=$(buildah from scratch)
+  mnt=$(buildah mount "$box")
   cp -a "$rootfs"/. "$mnt"/
-  buildah umount "$ctr" > /dev/null
+  buildah umount "$box" > /dev/null
   buildah config --env PATH=/usr/local/bin:/usr/local/sbin:/usr/sbin:/usr/bin:/sbin:/bin \
-    --env LANG=C.UTF-8 --cmd '["python3"]' "$ctr"
-  buildah commit --quiet --rm "$ctr" "$STANDIN" > /dev/null
+    --env LANG=C.UTF-8 --cmd '["python3"]' "$box"
+  buildah commit --quiet --rm "$box" "$STANDIN" > /dev/null
   rm -rf "$rootfs"
 }
 
