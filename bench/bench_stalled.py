@@ -4,7 +4,7 @@ Starts one `pepnet serve` subprocess on free loopback ports. In turns (0, 16, 64
 stalled streams, then the same counts reversed, ...), opens that many
 StreamPoses calls (8 per connection) that send windows of `--events` real IJRR
 events as fast as the server takes them and never read an answer, lets them
-run `--settle` seconds, then measures `--seconds` of
+run until none of their windows is queued (at most `--settle` seconds), then measures `--seconds` of
 Predict calls of one window from another connection, one after the other.
 Prints Predict p50/p99 (and errors) per count with the ratio against the
 0-stalled baseline of the same run, and the server's RSS against its memory
@@ -110,7 +110,7 @@ def predict_latencies(
     request = pb.PredictRequest(windows=[window])
     with grpc.insecure_channel(target, options=[("grpc.use_local_subchannel_pool", 1)]) as channel:
         stub = pb_grpc.PoseServiceStub(channel)
-        stub.Predict(request, timeout=30)  # connected
+        grpc.channel_ready_future(channel).result(timeout=30)
         stop_at = time.perf_counter() + seconds
         while time.perf_counter() < stop_at:
             t0 = time.perf_counter()
@@ -128,7 +128,12 @@ def main() -> None:
     ap.add_argument("--counts", type=int, nargs="+", default=[0, 16, 64], help="stalled streams")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=5.0, help="of Predict calls per count and round")
-    ap.add_argument("--settle", type=float, default=3.0, help="seconds the stalled streams run first")
+    ap.add_argument(
+        "--settle",
+        type=float,
+        default=30.0,
+        help="most seconds the stalled streams run first (until none of their windows is queued)",
+    )
     ap.add_argument("--events", type=int, default=65536, help="events per stalled window")
     ap.add_argument("--budget-mib", type=int, default=256)
     ap.add_argument("--client-window", type=int, default=0, help="stalled clients' window, 0: grpc's")
@@ -156,7 +161,10 @@ def main() -> None:
         for r in range(args.rounds):
             for count in args.counts if r % 2 == 0 else args.counts[::-1]:  # none always first
                 stalled = Stalled(target, big, count, args.client_window)
-                time.sleep(args.settle if count else 0.0)
+                settle_until = time.monotonic() + (args.settle if count else 0.0)
+                time.sleep(min(1.0, args.settle) if count else 0.0)
+                while time.monotonic() < settle_until and metric(url, "pepnet_queue_depth"):
+                    time.sleep(0.2)
                 values, failed = predict_latencies(target, small, args.seconds)
                 rss[count] = max(rss[count], rss_mib(server.proc.pid) - before)
                 stalled.close()
