@@ -6,8 +6,8 @@ import type { Pose } from "./pose";
 
 /** The defaults (the reference's): chosen on 1.5 ms windows with the model's noise, see docs/CLIENTS.md. */
 export const FILTER_DEFAULTS = {
-  minCutoff: 4.0, // Hz, the cutoff when still: lower is smoother and lags more
-  beta: 20.0, // cutoff added per unit of speed (Hz per m/s for translation, per rad/s for rotation)
+  minCutoff: 2.0, // Hz, the cutoff when still: lower is smoother and lags more
+  beta: 0.3, // cutoff added per unit of speed (Hz per m/s for translation, per rad/s for rotation)
   dCutoff: 4.0, // Hz, the cutoff of the speed estimate itself
   resetGapUs: 1_000_000, // a pose this long after the previous one starts the filter over
 } as const;

@@ -44,7 +44,7 @@ test("PoseFilter refuses bad parameters and values with the field and the rule",
   assert.throws(() => new PoseFilter({ resetGapUs: 1.5 }), { message: "resetGapUs: must be an integer, got 1.5" });
   assert.throws(() => new PoseFilter().update(0.5, [0, 0, 0], [0, 0, 0, 1]), { message: "t_us: must be integer microseconds, got 0.5" });
   assert.throws(() => new PoseFilter().update(0, [0, NaN, 0], [0, 0, 0, 1]), /^RangeError: translation: must be finite/);
-  assert.deepEqual(FILTER_DEFAULTS, { minCutoff: 4, beta: 20, dCutoff: 4, resetGapUs: 1_000_000 });
+  assert.deepEqual(FILTER_DEFAULTS, { minCutoff: 2, beta: 0.3, dCutoff: 4, resetGapUs: 1_000_000 });
 });
 
 test("apply smooths translation and rotation and keeps the window's fields", () => {

@@ -19,8 +19,8 @@
 namespace pepnet {
 
 struct FilterParams {
-  double min_cutoff = 4.0;         // Hz, the cutoff when still: lower is smoother and lags more
-  double beta = 20.0;              // cutoff added per unit of speed (Hz per m/s, per rad/s)
+  double min_cutoff = 2.0;         // Hz, the cutoff when still: lower is smoother and lags more
+  double beta = 0.3;               // cutoff added per unit of speed (Hz per m/s, per rad/s)
   double d_cutoff = 4.0;           // Hz, the cutoff of the speed estimate itself
   int64_t reset_gap_us = 1000000;  // a pose this long after the previous one starts the filter over
 };

@@ -107,8 +107,8 @@ class PoseFilter:
 
     def __init__(
         self,
-        min_cutoff: float = 4.0,
-        beta: float = 20.0,
+        min_cutoff: float = 2.0,
+        beta: float = 0.3,
         d_cutoff: float = 4.0,
         reset_gap_us: int = 1_000_000,
     ) -> None:
