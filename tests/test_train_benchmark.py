@@ -49,13 +49,18 @@ def test_bundle_strips_the_optimiser_and_exports_onnx_with_the_label_statistics(
     meta = read_metadata(onnx_path)
     np.testing.assert_allclose(meta.label_mean, source.label_stats.mean)
     assert meta.variant == "pepnet-tiny" and meta.training_data["split"] == "random"
-    assert meta.scene == "shapes_6dof"  # one sequence: a scene-specific model, named in its metadata
+    # a simulated sequence: the model names its scene by the simulator's texture and scene seed
+    assert (meta.scene, meta.scene_seed) == ("shapes", 7)
 
 
 def test_the_bundled_model_is_scene_specific_and_names_its_scene() -> None:
     from pepnet import BUNDLED_MODEL
+    from pepnet.model import scene_benchmark as sb
 
     meta = read_metadata(BUNDLED_MODEL)
-    assert meta.scene in {s.name for s in benchmark.SEQUENCES}
-    # trained on one scene's windows of a kind the trainer cuts (so `pepnet evaluate` re-derives them)
-    assert meta.training_data["windows"] in WINDOW_KINDS and len(meta.training_data["sequences"]) == 1
+    # trained on the scene benchmark's training paths of one scene, which anyone can simulate again
+    spec = sb.get_scene("shapes")
+    assert (meta.scene, meta.scene_seed) == (spec.texture, spec.scene_seed)
+    trained = [p["motion_seed"] for p in meta.training_data["scene"]["paths"]]
+    assert trained == list(spec.train_seeds[: len(trained)]) and not set(trained) & set(spec.held_out_seeds)
+    assert meta.training_data["windows"] in WINDOW_KINDS

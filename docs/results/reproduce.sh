@@ -58,5 +58,18 @@ $PEPNET benchmark protocol data/bench11 --model _ --out runs/protocol --split no
     --plots docs/results/curves/novel
 $PEPNET benchmark protocol data/bench11 --model _ --out runs/ablation-mse --report-only
 $PEPNET benchmark protocol data/bench11 --model _ --out runs/ablation-stream --report-only
-# the bundled model: the best point network of its scene (PEPNet-tiny on the consecutive windows)
-$PEPNET benchmark bundle runs/ablation-stream/random/pepnet-tiny/shapes_6dof/best.pt --assets pepnet/assets
+# the scene benchmark: survey paths through two scenes (16 training and 3 held-out paths of shapes,
+# 8 and 3 of poster), then each network trained on K paths and scored on the held-out ones
+$PEPNET benchmark scene build data/scenes --scene shapes
+$PEPNET benchmark scene build data/scenes --scene poster --paths 8
+S="$PEPNET benchmark scene run data/scenes --windows-per-path 400 --epochs 10 --threads $THREADS --out runs/scenes"
+$S --scene shapes --paths 16 --model pepnet-tiny
+$S --scene shapes --paths 16 --model baseline-tiny --model baseline --seed 0 --seed 1
+$S --scene poster --paths 8 --model pepnet-tiny
+$S --scene poster --paths 8 --model baseline-tiny --model baseline --seed 0 --seed 1
+$S --scene shapes --paths 4 --model pepnet-tiny --model baseline-tiny --model baseline
+$PEPNET benchmark scene report runs/scenes --plots docs/results/curves/scenes
+# the bundled model: PEPNet-tiny trained on the 16 training paths of the shapes scene, and its
+# held-out figure (raw and with the SDKs' pose filter), measured on the bundled checkpoint itself
+$PEPNET benchmark bundle runs/scenes/shapes/pepnet-tiny-k16-w400-e10-seed0/best.pt --assets pepnet/assets
+$PEPNET benchmark scene score pepnet/assets/pepnet-tiny.pt --scenes data/scenes --scene shapes
