@@ -18,6 +18,7 @@ and ends with UNAVAILABLE and the count.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -224,7 +225,7 @@ class _Stream:
                 if read.future is None:
                     self._mark_ready(read)
                 else:
-                    read.future.add_done_callback(lambda _, read=read: self._mark_ready(read))
+                    read.future.add_done_callback(functools.partial(self._when_done, read))
                 self.pending.append(read)
                 engine.metrics.stream_in_flight.inc()
                 self.changed.set()
@@ -337,6 +338,9 @@ class _Stream:
                 seq=read.seq, code=code, field=err.field or "", message=err.message, reason=err.reason
             )
         )
+
+    def _when_done(self, read: _Read, _: asyncio.Future) -> None:
+        self._mark_ready(read)
 
     def _mark_ready(self, read: _Read) -> None:
         if not read.released:
