@@ -297,9 +297,10 @@ def test_refused_windows_keep_their_place_and_are_not_retried(server):
     assert session.stats.reconnects == 0 and session.stats.refused == 1
 
 
-def test_queue_full_windows_are_sent_again_after_a_backoff():
-    """A server whose queue holds 2 windows refuses most of a burst with queue_full (RESOURCE_EXHAUSTED):
-    the session backs off, resends from the refused window, and still answers each window once."""
+def test_a_full_queue_holds_a_stream_back_instead_of_refusing_its_windows():
+    """A server whose queue holds 2 windows reads a burst of 12 from a stream only as places free up
+    (a stream waits for its place in the queue; only unary calls get queue_full): each window is
+    answered once, in order, none refused, none sent again."""
     busy = ServerThread(queue_size=2, max_batch=1, max_queue_delay_us=0)
     windows = as_windows(real_windows())[:12]
     try:
@@ -314,7 +315,7 @@ def test_queue_full_windows_are_sent_again_after_a_backoff():
         busy.stop()
     assert [type(a) for a in answers] == [Pose] * len(windows)
     assert [a.seq for a in answers] == [w.seq for w in windows]
-    assert refused > 0 and session.stats.resent > 0 and session.stats.gave_up == 0
+    assert refused == 0 and session.stats.resent == 0 and session.stats.gave_up == 0
 
 
 def test_session_checks_its_options():
