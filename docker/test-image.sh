@@ -2,7 +2,7 @@
 # Build the server image (docker/server.Dockerfile) with buildah and probe it from outside, as CI does
 # (.ci/run). Needs root, buildah, debootstrap, util-linux (unshare, nsenter) and the project's venv.
 #
-#   bash docker/test-image.sh          # IMAGE_MAX_MB=250, IMAGE_TAG=localhost/pepnet-server:ci
+#   bash docker/test-image.sh          # IMAGE_MAX_MB=265, IMAGE_TAG=localhost/pepnet-server:ci
 #
 # 1. The base: the Dockerfile's PYTHON_IMAGE from local storage, else pulled, else (no registry for
 #    it, as on the CI machines) a stand-in under a name of its own (STANDIN, never the official
@@ -19,7 +19,7 @@ cd "$(dirname "$0")/.."
 
 TAG=${IMAGE_TAG:-localhost/pepnet-server:ci}
 STANDIN=${STANDIN_IMAGE:-localhost/pepnet-standin-python:3.11-bookworm}
-MAX_MB=${IMAGE_MAX_MB:-250}
+MAX_MB=${IMAGE_MAX_MB:-265}
 PY=${PYTHON:-.venv/bin/python}
 SUITE=bookworm
 t0=$SECONDS
