@@ -29,6 +29,7 @@ def test_demo_streams_scores_and_plots(tmp_path, capsys):
     raw = (tmp_path / "poses.txt").read_text().splitlines()
     filtered = (tmp_path / "poses-filtered.txt").read_text().splitlines()
     assert len(raw) == len(filtered) == 1 + 24
-    assert raw[1] == filtered[1] and raw[5] != filtered[5]  # the filter starts at the first pose
+    # the filter starts at the first pose (its quaternion normalised) and smooths the later ones
+    assert raw[1].split()[:4] == filtered[1].split()[:4] and raw[5].split()[1:4] != filtered[5].split()[1:4]
     out = capsys.readouterr().out
     assert "never saw" in out and "filtered" in out and "poses/s over gRPC" in out

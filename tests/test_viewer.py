@@ -27,11 +27,11 @@ TS = ROOT / "clients" / "typescript"
 EVENTS = ROOT / "tests" / "fixtures" / "ijrr" / "shapes_rotation" / "events.txt"
 TOKEN = "viewer-test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-# Poses (translation, quaternion) agree within 1e-5 on both feeds. The page's own feed runs
-# onnxruntime-web's WASM kernels, whose sums round differently from native onnxruntime's: the Euler
-# angles, the output furthest down the graph, differ by up to 1.4e-5 on this slice (docs/EXPORT.md:
-# up to 3.1e-5 over all outputs on 8 windows).
-EULER_TOLERANCE = {"upload": 1e-5, "local": 5e-5}
+# The server's feed is the server's poses exactly. The page's own feed runs onnxruntime-web's WASM
+# kernels, whose sums round differently from native onnxruntime's: up to 1.3e-5 in translation and
+# 1.5e-5 in the Euler angles on this slice with the bundled model (docs/EXPORT.md: up to 3.1e-5
+# over all outputs on 8 windows), so it is held to 5e-5.
+TOLERANCE = {"upload": 1e-5, "local": 5e-5}
 CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
 
 
@@ -211,11 +211,10 @@ def test_viewer_in_chromium_draws_both_feeds_with_the_servers_poses(server, tmp_
                 (p["seq"], p["timestamp_us"]) for p in expected
             ], button
             diff = np.abs(np.array([numbers(p) for p in shown]) - np.array([numbers(p) for p in expected]))
-            assert diff[:, :7].max() <= 1e-5, (button, diff.max(axis=0))  # translation, quaternion
-            assert diff[:, 7:].max() <= EULER_TOLERANCE[button], (button, diff.max(axis=0))
+            assert diff.max() <= TOLERANCE[button], (button, diff.max(axis=0))
             text = driver.find_element("id", "translation").text
             shown_last = [float(v) for v in text.split()]
-            np.testing.assert_allclose(shown_last, expected[-1]["translation"], atol=1e-5)
+            np.testing.assert_allclose(shown_last, expected[-1]["translation"], atol=TOLERANCE[button])
             assert float(driver.find_element("id", "latency").text) > 0
 
         # The pose filter toggle: the SDK's PoseFilter over the page's poses, as the reference's.
