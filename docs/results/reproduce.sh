@@ -68,6 +68,7 @@ $S --scene shapes --paths 16 --model baseline-tiny --model baseline --seed 0 --s
 $S --scene poster --paths 8 --model pepnet-tiny
 $S --scene poster --paths 8 --model baseline-tiny --model baseline --seed 0 --seed 1
 $S --scene shapes --paths 4 --model pepnet-tiny --model baseline-tiny --model baseline
+$S --scene poster --paths 4 --model pepnet-tiny --model baseline-tiny --model baseline
 $PEPNET benchmark scene report runs/scenes --plots docs/results/curves/scenes
 # the bundled model: PEPNet-tiny trained on the 16 training paths of the shapes scene, and its
 # held-out figure (raw and with the SDKs' pose filter), measured on the bundled checkpoint itself
