@@ -10,8 +10,10 @@ once; the refusals are counted, and logged at most once per `LOG_EVERY_S` with t
 While the door is full, `probe_connections` more are taken for the probe paths only (health,
 readiness, metrics) with a short header time limit, so that an orchestrator never kills a server
 that is only busy. A request answered before its body has arrived (408, 413, 401, ...) ends its
-connection: the client is told (end of stream) at once, and the connection closes after
-`LINGER_S` whether the client goes on sending or not, so a trickled body cannot keep its place.
+connection: the client is told (end of stream) at once; what it still sends is read and dropped (so
+that it can finish sending and read the answer: closing on unread data would reset the connection
+and lose the answer), and the connection closes once the client is quiet for `LINGER_S`, and at the
+latest `LINGER_MAX_S` after the answer, so a trickled body cannot keep its place.
 
 This subclasses uvicorn's httptools protocol (internals: pyproject.toml bounds uvicorn's version).
 """
@@ -33,7 +35,8 @@ from pepnet.server.metrics import Metrics
 log = logging.getLogger("pepnet.server")
 LOG_EVERY_S = 10.0
 PROBE_HEADER_TIMEOUT_S = 1.0  # a probe sends its request at once; an idle socket in its place goes soon
-LINGER_S = 1.0  # after an answer that ends the connection: for the answer to reach the client first
+LINGER_S = 1.0  # after an answer that ends the connection: the client quiet this long, it is closed
+LINGER_MAX_S = 5.0  # and at the latest this long after the answer, whatever the client still sends
 PROBE_PATHS = {b"/v2/health/live", b"/v2/health/ready", b"/metrics"}
 
 
@@ -64,6 +67,30 @@ class Refusals:
                 extra={"door": "rest", "max_connections": self.cap, "refused": self.unlogged},
             )
             self.unlogged, self.logged_at = 0, now
+
+
+class _EarlyAnswers:
+    """A request's view of its connection's transport: closing it while the request's body is still
+    arriving ends the connection gently (LimitedProtocol.end_early) instead of at once."""
+
+    def __init__(self, protocol: Any) -> None:
+        self._protocol = protocol
+
+    def write(self, data: bytes) -> None:
+        self._protocol.transport.write(data)
+
+    def is_closing(self) -> bool:
+        return bool(self._protocol.transport.is_closing())
+
+    def close(self) -> None:
+        cycle = self._protocol.cycle
+        if cycle is not None and cycle.more_body and not self._protocol.transport.is_closing():
+            self._protocol.end_early()
+        else:
+            self._protocol.transport.close()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._protocol.transport, name)
 
 
 def limited_protocol(
@@ -106,6 +133,7 @@ def limited_protocol(
         _lingering = False
         _address = ""
         _header_timer: asyncio.TimerHandle | None = None
+        _linger_timer: asyncio.TimerHandle | None = None
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             peer = transport.get_extra_info("peername")
@@ -139,11 +167,15 @@ def limited_protocol(
             if left:
                 clients[self._address] = left
             self._disarm()
+            if self._linger_timer is not None:
+                self._linger_timer.cancel()
             super().connection_lost(exc)
 
         def data_received(self, data: bytes) -> None:
-            if not self._lingering:  # after an early answer: what the client still sends is dropped
+            if not self._lingering:
                 super().data_received(data)
+            else:  # after an early answer: what the client still sends is dropped
+                self._linger(LINGER_S)
 
         def send_400_response(self, msg: str) -> None:  # uvicorn's is text/plain
             self.transport.write(_answer(ServeError("malformed", f"request: {msg}", "request")))
@@ -160,6 +192,17 @@ def limited_protocol(
                 refuse(self.transport, only_probes)
                 return
             super().on_headers_complete()
+            cycle = self.cycle
+            if cycle is not None and not cycle.response_started:
+                cycle.transport = _EarlyAnswers(self)  # type: ignore[assignment]
+                send = cycle.send
+
+                async def send_telling(message: Any) -> None:
+                    if message["type"] == "http.response.start" and cycle.more_body:
+                        cycle.keep_alive = False  # answered before the body arrived: `connection: close`
+                    await send(message)
+
+                cycle.send = send_telling  # type: ignore[method-assign]
 
         def on_body(self, body: bytes) -> None:
             if not self._turned_away:
@@ -172,11 +215,25 @@ def limited_protocol(
         def on_response_complete(self) -> None:
             super().on_response_complete()
             if self.cycle is not None and self.cycle.more_body and not self.transport.is_closing():
-                # answered before the body arrived: the rest of it would be read as the next request
-                self._lingering = True
-                if self.transport.can_write_eof():
-                    self.transport.write_eof()
-                self.loop.call_later(LINGER_S, self.transport.close)
+                self.end_early()  # the rest of the body would be read as the next request
+
+        def end_early(self) -> None:
+            """An answer sent before its body arrived: end of stream to the client, and what it still
+            sends read and dropped until it is quiet (closing on unread data would reset the
+            connection, and the client would lose the answer)."""
+            if self._lingering:
+                return
+            self._lingering = True
+            if self.transport.can_write_eof():
+                self.transport.write_eof()
+            self.transport.resume_reading()  # uvicorn pauses reading while a body waits for the app
+            self.loop.call_later(LINGER_MAX_S, self.transport.close)
+            self._linger(LINGER_S)
+
+        def _linger(self, quiet_s: float) -> None:
+            if self._linger_timer is not None:
+                self._linger_timer.cancel()
+            self._linger_timer = self.loop.call_later(quiet_s, self.transport.close)
 
         def _arm(self) -> None:
             self._disarm()
