@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pepnet.model.train_config import TrainConfig  # torch-free: the train command's options
-from pepnet.options import settings_options
+from pepnet.options import key_value, settings_options
 
 app = typer.Typer(help="PEPNet event-camera pose relocalisation: train, export, serve.", no_args_is_help=True)
 console = Console()
@@ -193,19 +193,6 @@ def benchmark_bundle(
         console.print(f"{path} ({path.stat().st_size / 1e6:.2f} MB)")
 
 
-def _key_value(text: str, field: str) -> tuple[str, object]:
-    """KEY=VALUE with a JSON value (16, [256, 128, 64]) or else a plain string (max)."""
-    import json
-
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise typer.BadParameter(f"{field}: must be KEY=VALUE, got {text!r}")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
-
-
 @benchmark_app.command("protocol")
 def benchmark_protocol(
     benchmark: Annotated[str, typer.Argument(help="The folder `pepnet benchmark build` wrote.")],
@@ -245,7 +232,7 @@ def benchmark_protocol(
         if report_only:
             result = protocol.report(Path(out) / split)
         else:
-            changes = dict(_key_value(a, "arch") for a in arch or [])
+            changes = dict(key_value(a, "arch") for a in arch or [])
             options: dict[str, object] = {"threads": threads, "amp": amp, "loss": loss, "sampling": sampling}
             options |= {"arch": changes, "init_seed": init_seed, "jitter": jitter}
             result = protocol.run(benchmark, out, models, split, epochs, only, windows, **options)
