@@ -97,20 +97,21 @@ def test_pose_distance_finds_the_nearest_pose():
 def test_the_scene_benchmark_end_to_end(tmp_path):
     runner = CliRunner()
     scenes, out = tmp_path / "scenes", tmp_path / "runs"
+    build = [
+        "benchmark",
+        "scene",
+        "build",
+        str(scenes),
+        "--scene",
+        "shapes",
+        "--paths",
+        "2",
+        "--duration",
+        "0.25",
+    ]
     built = runner.invoke(
         app,
-        [
-            "benchmark",
-            "scene",
-            "build",
-            str(scenes),
-            "--scene",
-            "shapes",
-            "--paths",
-            "2",
-            "--duration",
-            "0.25",
-        ],
+        build,
     )
     assert built.exit_code == 0, built.output
     manifest = json.loads((scenes / "shapes" / "scene.json").read_text())["paths"]
@@ -131,18 +132,7 @@ def test_the_scene_benchmark_end_to_end(tmp_path):
     mtime = (scenes / "shapes" / "path-1001" / "events.txt").stat().st_mtime_ns
     again = runner.invoke(
         app,
-        [
-            "benchmark",
-            "scene",
-            "build",
-            str(scenes),
-            "--scene",
-            "shapes",
-            "--paths",
-            "2",
-            "--duration",
-            "0.25",
-        ],
+        build,
     )
     assert (
         again.exit_code == 0 and (scenes / "shapes" / "path-1001" / "events.txt").stat().st_mtime_ns == mtime
