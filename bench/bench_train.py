@@ -1,113 +1,180 @@
-"""Training throughput of both variants: the trainer as it was against the trainer as it is.
+"""Training step of both variants: the trainer of commit 075a600 against the trainer as it is.
 
-One training step (forward, backward, optimiser) at B = 32 on 2 threads, per
-variant, in three set-ups measured in one run, interleaved step by step so
-that the machine's noise falls on all alike:
-- "sampling per step": FPS and KNN in every forward pass (`--sampling random`,
-  the only mode before the indices were cached) and Adam's per-tensor kernels;
-- "indices cached": the indices precomputed once per window
-  (model/data/samples.py, `--sampling fixed`, the default) and fused Adam;
-- "cached + bf16": the same under bf16 autocast (`--amp`).
-Prints the median step time, windows per second and the ratio to the first
-set-up. Also prints where a step's time goes (sampling, forward, backward,
-optimiser). Asserts nothing about time: the machine is shared and noisy.
+One training step (forward, backward, Adam) at B = 32 on 2 cores, per variant,
+in three set-ups measured in one run, interleaved step by step so that the
+machine's noise falls on all alike:
+- "075a600": the step as it was (the baseline): one process with 2 threads,
+  the indices cached, fp32, the plain operations (`train_ops.plain()`: the
+  forms evaluation and the export use, unchanged since);
+- "faster ops, 1 x 2 threads": the same process with model/train_ops.py's forms;
+- "faster ops, 2 x 1 thread": `pepnet train`'s default, two processes of one
+  thread with 16 windows each in DistributedDataParallel (gloo on loopback),
+  timed on rank 0 (a step ends when both have applied the averaged gradients).
+All start from the same weights and take the same batch. Prints the median step
+time, windows per second, the ratio to the baseline and where a step's time goes
+(forward, backward with the gradients' all-reduce, optimiser). With `--json`,
+one JSON line instead: {"variants": {"pepnet-tiny": {"ratio": R, ...}, ...}}.
+Asserts nothing about time: the machine is shared and noisy.
 
-    python bench/bench_train.py [--steps 5] [--variant pepnet-tiny]
+    python bench/bench_train.py [--steps 7] [--variant pepnet-tiny] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
+import os
 import statistics
 import time
 
 import numpy as np
 import torch
+import torch.multiprocessing as mp
 from rich.console import Console
 from rich.table import Table
 
+from pepnet.model import train_ops
 from pepnet.model.config import VARIANTS
 from pepnet.model.loss import PoseLoss
 from pepnet.model.pepnet import PEPNet
+from pepnet.model.train import free_port
 
-SETUPS = ("sampling per step", "indices cached", "cached + bf16")
+BASELINE, FAST, DEFAULT = "075a600", "faster ops, 1 x 2 threads", "faster ops, 2 x 1 thread"
+PROCESSES = 2
 
 
-def windows(batch: int, n: int) -> torch.Tensor:
-    pts = np.random.default_rng(0).random((batch, n, 3), dtype=np.float32)
+def batch(variant: str, size: int) -> tuple[torch.Tensor, list, torch.Tensor]:
+    """A batch of random time-ordered windows, its cached sampling indices and targets."""
+    config = VARIANTS[variant]
+    pts = np.random.default_rng(0).random((size, config.num_points, 3), dtype=np.float32)
     pts[..., 2] = np.sort(pts[..., 2], axis=1)
-    return torch.from_numpy(pts)
+    x = torch.from_numpy(pts)
+    with torch.no_grad():
+        samples = PEPNet(config).sample(x)  # what the dataset hands over when the indices are cached
+    return x, samples, torch.randn(size, 6, generator=torch.Generator().manual_seed(0))
 
 
-def step(net, opt, x, target, cached, bf16: bool, loss_fn) -> tuple[float, float, float, float]:
-    """One training step; seconds spent sampling (none when cached), forward, backward, optimiser."""
+def network(variant: str) -> tuple[torch.nn.Module, torch.optim.Optimizer]:
+    torch.manual_seed(0)
+    net = PEPNet(VARIANTS[variant])
+    return net, torch.optim.Adam(net.parameters(), 1e-3, weight_decay=1e-4, fused=True)
+
+
+def step(model, optimiser, x, samples, target, loss_fn) -> tuple[float, float, float]:
+    """One training step: seconds spent in the forward pass, the backward pass, the optimiser."""
     t0 = time.perf_counter()
-    if cached is None:
-        with torch.no_grad():
-            samples = net.sample(x)
-    else:
-        samples = cached
+    loss = loss_fn(model(x, samples), target)
     t1 = time.perf_counter()
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        pred = net(x, samples)
-    loss = loss_fn(pred.float(), target)
-    t2 = time.perf_counter()
-    opt.zero_grad(set_to_none=True)
+    optimiser.zero_grad(set_to_none=True)
     loss.backward()
-    t3 = time.perf_counter()
-    opt.step()
-    t4 = time.perf_counter()
-    return t1 - t0, t2 - t1, t3 - t2, t4 - t3
+    t2 = time.perf_counter()
+    optimiser.step()
+    return t1 - t0, t2 - t1, time.perf_counter() - t2
+
+
+def _rank_main(rank: int, variant: str, size: int, port: int, pipes) -> None:
+    """One process of the DDP set-up: a step on its half of the batch each time it is asked."""
+    import torch.distributed as dist
+    from torch.nn.parallel import DistributedDataParallel
+
+    torch.set_num_threads(1)
+    os.environ |= {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+    dist.init_process_group("gloo", rank=rank, world_size=PROCESSES)
+    x, samples, target = batch(variant, size)
+    part = slice(rank * size // PROCESSES, (rank + 1) * size // PROCESSES)
+    net, optimiser = network(variant)
+    model = DistributedDataParallel(net)
+    mine = (x[part], [(c[part], n[part]) for c, n in samples], target[part])
+    conn = pipes[rank]
+    while conn.recv():
+        conn.send(step(model, optimiser, *mine, PoseLoss()))
+    dist.destroy_process_group()
+
+
+def measure(variant: str, steps: int, size: int) -> dict[str, list[tuple[float, float, float]]]:
+    torch.set_num_threads(PROCESSES)
+    x, samples, target = batch(variant, size)
+    loss_fn = PoseLoss()
+    single = {setup: network(variant) for setup in (BASELINE, FAST)}
+    pipes = [mp.Pipe() for _ in range(PROCESSES)]
+    ranks = mp.start_processes(
+        _rank_main,
+        args=(variant, size, free_port(), [theirs for _, theirs in pipes]),
+        nprocs=PROCESSES,
+        join=False,
+        start_method="spawn",
+    )
+    mine = [ours for ours, _ in pipes]
+
+    def run(setup: str) -> tuple[float, float, float]:
+        if setup == DEFAULT:
+            for conn in mine:
+                conn.send(True)
+            return max((conn.recv() for conn in mine), key=sum)  # the step ends with the slower rank
+        with train_ops.plain() if setup == BASELINE else contextlib.nullcontext():
+            return step(*single[setup], x, samples, target, loss_fn)
+
+    times: dict[str, list[tuple[float, float, float]]] = {s: [] for s in (BASELINE, FAST, DEFAULT)}
+    try:
+        for setup in times:
+            run(setup)  # warm-up
+        for _ in range(steps):
+            for setup in times:
+                times[setup].append(run(setup))
+    finally:
+        for conn in mine:
+            conn.send(False)
+        ranks.join()
+    return times
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=7)
     parser.add_argument("--batch", type=int, default=32)
-    parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--variant", action="append", choices=list(VARIANTS))
+    parser.add_argument("--json", action="store_true", help="one JSON line instead of the tables")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    loss_fn = PoseLoss()
 
-    speed = Table(title=f"Training step, B = {args.batch}, {args.threads} threads (median of {args.steps})")
+    report: dict[str, dict] = {}
+    for variant in args.variant or list(VARIANTS):
+        times = measure(variant, args.steps, args.batch)
+        median = {s: statistics.median(sum(t) for t in ts) for s, ts in times.items()}
+        report[variant] = {
+            "ratio": round(median[BASELINE] / median[DEFAULT], 3),
+            "batch": args.batch,
+            "steps": args.steps,
+            "setups": {
+                s: {
+                    "s_per_step": round(median[s], 4),
+                    "windows_per_s": round(args.batch / median[s], 2),
+                    "ratio": round(median[BASELINE] / median[s], 3),
+                    "parts_s": dict(
+                        zip(
+                            ("forward", "backward", "optimiser"),
+                            (round(statistics.median(t[i] for t in ts), 4) for i in range(3)),
+                            strict=True,
+                        )
+                    ),
+                }
+                for s, ts in times.items()
+            },
+        }
+    if args.json:
+        print(json.dumps({"variants": report, "cores": os.cpu_count(), "load": os.getloadavg()[0]}))
+        return
+    speed = Table(title=f"Training step, B = {args.batch}, 2 cores (median of {args.steps}, interleaved)")
     for col in ("variant", "set-up", "s / step", "windows / s", "ratio"):
         speed.add_column(col, justify="right")
     parts = Table(title="Where a step goes (seconds, median)")
-    for col in ("variant", "set-up", "sampling", "forward", "backward", "optimiser"):
+    for col in ("variant", "set-up", "forward", "backward", "optimiser"):
         parts.add_column(col, justify="right")
-
-    for name in args.variant or list(VARIANTS):
-        config = VARIANTS[name]
-        x = windows(args.batch, config.num_points)
-        target = torch.randn(args.batch, 6, generator=torch.Generator().manual_seed(0))
-        nets, optimisers = {}, {}
-        for setup in SETUPS:
-            torch.manual_seed(0)
-            nets[setup] = PEPNet(config)
-            optimisers[setup] = torch.optim.Adam(
-                nets[setup].parameters(), 1e-3, weight_decay=1e-4, fused=setup != SETUPS[0]
-            )
-        with torch.no_grad():
-            cached = nets[SETUPS[1]].sample(x)  # what the dataset hands over when the indices are cached
-
-        runs = {
-            setup: (nets[setup], optimisers[setup], x, target, None if setup == SETUPS[0] else cached)
-            for setup in SETUPS
-        }
-        for setup in SETUPS:
-            step(*runs[setup], setup == SETUPS[2], loss_fn)  # warm-up
-        times: dict[str, list[tuple[float, ...]]] = {s: [] for s in SETUPS}
-        for _ in range(args.steps):
-            for setup in SETUPS:
-                times[setup].append(step(*runs[setup], setup == SETUPS[2], loss_fn))
-        base = statistics.median(sum(t) for t in times[SETUPS[0]])
-        for setup in SETUPS:
-            total = statistics.median(sum(t) for t in times[setup])
-            speed.add_row(name, setup, f"{total:.3f}", f"{args.batch / total:.1f}", f"{base / total:.2f}x")
-            parts.add_row(
-                name, setup, *(f"{statistics.median(t[i] for t in times[setup]):.3f}" for i in range(4))
-            )
+    for variant, r in report.items():
+        for s, v in r["setups"].items():
+            cells = f"{v['s_per_step']:.3f}", f"{v['windows_per_s']:.1f}", f"{v['ratio']:.2f}x"
+            speed.add_row(variant, s, *cells)
+            parts.add_row(variant, s, *(f"{p:.3f}" for p in v["parts_s"].values()))
     console = Console()
     console.print(speed)
     console.print(parts)

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pepnet.model import train_ops
 from pepnet.model.config import PEPNetConfig
 from pepnet.model.sampling import Samples, gather_points, sample_stages, weigh_time
 
@@ -28,8 +29,12 @@ class LinearBN(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shape = x.shape
-        y = self.bn(self.linear(x.reshape(-1, shape[-1])))
-        return y.reshape(*shape[:-1], -1)
+        flat = x.reshape(-1, shape[-1])
+        if self.training and train_ops.enabled():
+            y = train_ops.linear(flat, self.linear.weight, self.linear.bias)
+        else:
+            y = self.linear(flat)
+        return self.bn(y).reshape(*shape[:-1], -1)
 
 
 class ResidualBlock(nn.Module):
@@ -57,7 +62,10 @@ class GeometricAffine(nn.Module):
     def forward(self, grouped: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
         b, _, k, _ = grouped.shape  # grouped [B, S, K, C], centre [B, S, C]
         offsets = grouped - centre.unsqueeze(2)
-        std = offsets.reshape(b, -1).std(dim=-1).reshape(b, 1, 1, 1)  # one std per sample
+        if self.training and train_ops.enabled():
+            std = train_ops.per_sample_std(offsets).reshape(b, 1, 1, 1)
+        else:
+            std = offsets.reshape(b, -1).std(dim=-1).reshape(b, 1, 1, 1)  # one std per sample
         offsets = torch.addcmul(self.beta, offsets, self.alpha / (std + 1e-5))  # one pass over the groups
         return torch.cat([offsets, centre.unsqueeze(2).expand(-1, -1, k, -1)], dim=-1)  # [B, S, K, 2C]
 
@@ -72,6 +80,8 @@ class AttentionPool(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x [..., L, D] pooled over L (the second-to-last axis) -> [..., D] and the weights [..., L]."""
         weights = torch.softmax(self.score(x), dim=-2)  # [..., L, 1]
+        if self.training and train_ops.enabled():
+            return train_ops.attention_pool(weights, x), weights.squeeze(-1)
         # A batched [1, L] x [L, D] product: no [..., L, D] temporary for weights * x.
         return (weights.transpose(-1, -2) @ x).squeeze(-2), weights.squeeze(-1)
 

@@ -19,10 +19,18 @@ The run, step by step:
    validation score (median translation m + median rotation rad, averaged
    over sequences, as the paper's Fig. 1 adds them) improved.
 
-Multi-process training: started by `torchrun`, each process trains on its
-share of the windows (DistributedSampler) in DistributedDataParallel, gloo on
-CPU and nccl on GPU; `batch_size` is per process. Rank 0 validates and writes
-the checkpoints; BatchNorm statistics are rank 0's (DDP broadcasts them).
+Several processes: on a CPU, `pepnet train` starts one process per core (at
+most one per 16 windows of a batch), each with one thread, instead of one
+process with a thread per core: the steps' small and medium operations
+scale poorly over threads, so two 1-thread processes step faster than one
+2-thread process (docs/RESULTS.md, training speed). `torchrun` starts them
+itself, on one machine or several. Each process trains on its share of the
+windows (DistributedSampler) in DistributedDataParallel, gloo on CPU and
+nccl on GPU, and takes batch_size / processes windows of a step, so a step
+is the same batch whatever the processes; BatchNorm's batch statistics are
+those of each process's windows. Rank 0 validates (with every core) and
+writes the checkpoints; BatchNorm's running statistics are rank 0's (DDP
+broadcasts them).
 """
 
 from __future__ import annotations
@@ -259,10 +267,71 @@ def train(cfg: TrainConfig) -> nn.Module:
 
     The checkpoints are in cfg.out: last.pt after every epoch, best.pt for the best validation score.
     """
+    world = local_processes(cfg)
+    if world > 1 and "WORLD_SIZE" not in os.environ:
+        return _train_in_processes(cfg, world)
+    return _train_here(cfg, cfg.threads)
+
+
+def local_processes(cfg: TrainConfig) -> int:
+    """How many processes `train` starts on this machine: cfg.processes, else one per core (CPU
+    only) with at least 16 windows each, a divisor of the batch so that each takes as many."""
+    if cfg.processes is not None:
+        return cfg.processes
+    if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
+        return 1
+    cores = len(os.sched_getaffinity(0))
+    fits = [n for n in range(2, cores + 1) if cfg.batch_size % n == 0 and cfg.batch_size // n >= 16]
+    return max(fits, default=1)
+
+
+def _train_in_processes(cfg: TrainConfig, world: int) -> nn.Module:
+    """train(cfg) in `world` local processes of one thread (gloo on loopback); returns last.pt's network."""
+    import torch.multiprocessing as mp
+
+    errors = mp.get_context("spawn").SimpleQueue()
+    try:
+        mp.start_processes(
+            _process_main, args=(cfg, world, free_port(), errors), nprocs=world, start_method="spawn"
+        )
+    except mp.ProcessRaisedException:
+        if not errors.empty():  # a process's own error (bad data, bad settings), with its message
+            usage, message = errors.get()
+            raise (ValueError if usage else RuntimeError)(message) from None
+        raise
+    return load_checkpoint(Path(cfg.out) / "last.pt").build_model()
+
+
+def _process_main(rank: int, cfg: TrainConfig, world: int, port: int, errors) -> None:
+    os.environ |= {
+        "MASTER_ADDR": "127.0.0.1",
+        "MASTER_PORT": str(port),
+        "WORLD_SIZE": str(world),
+        "RANK": str(rank),
+        "LOCAL_RANK": str(rank),
+    }
+    try:
+        _train_here(cfg, threads=1)
+    except Exception as err:
+        errors.put((isinstance(err, ValueError), str(err)))
+        raise
+
+
+def free_port() -> int:
+    """A free TCP port on loopback, for the processes' rendezvous."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _train_here(cfg: TrainConfig, threads: int | None) -> nn.Module:
+    """This process's part of the training: all of it, or one rank's under DDP."""
     procs = start_processes(cfg.device)
     try:
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+        if threads:
+            torch.set_num_threads(threads)
         run = set_up(cfg, procs)
         for epoch in range(run.start, cfg.epochs + 1):
             record = fit_epoch(run, epoch)
@@ -305,7 +374,12 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
     sampler: DistributedSampler = DistributedSampler(
         train_set, procs.world, procs.rank, shuffle=True, seed=cfg.run_seed
     )
-    batch = min(cfg.batch_size, len(sampler))
+    if cfg.batch_size % procs.world or cfg.batch_size // procs.world < 2:
+        raise ValueError(
+            f"batch_size: must be a multiple of the {procs.world} processes with at least 2 windows "
+            f"each (BatchNorm), got {cfg.batch_size}"
+        )
+    batch = min(cfg.batch_size // procs.world, len(sampler))
     if batch < 2:
         raise ValueError(
             f"sequences: {len(train_set)} training windows are too few for {procs.world} processes"
@@ -361,7 +435,13 @@ def end_epoch(run: Run, record: dict) -> None:
     from pepnet.model.evaluate import validate
 
     cfg, out = run.cfg, Path(run.cfg.out)
-    val = validate(run.network, run.val_sets, run.splits, run.stats, cfg.batch_size, run.procs.device)
+    threads = torch.get_num_threads()
+    if run.procs.world > 1 and run.procs.device.type == "cpu":
+        torch.set_num_threads(threads * run.procs.world)  # the other processes wait for this one
+    try:
+        val = validate(run.network, run.val_sets, run.splits, run.stats, cfg.batch_size, run.procs.device)
+    finally:
+        torch.set_num_threads(threads)
     run.history.append(record | val)
     improved = val["score"] < run.best
     run.best = min(run.best, val["score"])
@@ -410,10 +490,14 @@ def _train_epoch(run: Run, batches: Iterable[dict], desc: str) -> dict:
             loss=f"{total / seen:.4f}", win_s=f"{seen * procs.world / (time.perf_counter() - t0):.1f}"
         )
     seconds = time.perf_counter() - t0
+    if procs.world > 1:  # the loss over every process's windows
+        sums = torch.tensor([total, seen], dtype=torch.float64, device=procs.device)
+        dist.all_reduce(sums)
+        total, seen = sums.tolist()
     return {
         "train_loss": total / max(seen, 1),
         "seconds": seconds,
-        "windows_per_s": seen * procs.world / seconds,
+        "windows_per_s": seen / seconds,
     }
 
 

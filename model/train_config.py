@@ -46,7 +46,7 @@ class TrainConfig:
     max_windows: int | None = setting(None, "Evenly spaced windows kept per sequence (default: all).")
     num_points: int = setting(1024, "N: the events a window's points are sampled to.")
     epochs: int = setting(30, "Passes over the training windows.")
-    batch_size: int = setting(32, "Windows per batch, per process.")
+    batch_size: int = setting(32, "Windows per step, shared by the training processes.")
     lr: float = setting(1e-3, "Adam's learning rate, the start of the cosine schedule.")
     weight_decay: float = setting(1e-4, "Adam's weight decay.")
     alpha: float = setting(0.5, "Weight of the loss's translation term (the paper's Table 5).")
@@ -56,7 +56,13 @@ class TrainConfig:
         None, "Seeds the weights, batch order, draws and dropout alone (same split): run-to-run spread."
     )
     num_workers: int = setting(0, "DataLoader worker processes (0: load in the training process).")
-    threads: int | None = setting(None, "Torch threads per process (default: torch's own).")
+    processes: int | None = setting(
+        None,
+        "Training processes on this machine's CPU, one thread each (DDP, gloo), each with "
+        "batch_size / processes windows (default: one per core, at most one per 16 windows; "
+        "1: one process with `threads` threads). Under torchrun, torchrun's processes.",
+    )
+    threads: int | None = setting(None, "Torch threads of a single process (default: torch's own).")
     device: str = setting("auto", "auto, cpu or cuda.")
     resume: str | None = setting(None, "Continue from a last.pt with its settings (flags override them).")
 
@@ -84,6 +90,11 @@ class TrainConfig:
                 raise ValueError(f"{name}: must be at least 1, got {getattr(self, name)}")
         if self.batch_size < 2:
             raise ValueError("batch_size: BatchNorm needs at least 2 windows per batch")
+        if self.processes is not None and not 1 <= self.processes <= self.batch_size // 2:
+            raise ValueError(
+                f"processes: must be 1 to batch_size / 2 (BatchNorm needs 2 windows per process), "
+                f"got {self.processes}"
+            )
         if not 0 <= self.jitter < 0.1:
             raise ValueError(
                 f"jitter: must be >= 0 and below 0.1 (a std on coordinates in [0, 1]), got {self.jitter}"

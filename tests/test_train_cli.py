@@ -43,6 +43,7 @@ CHANGED: dict[str, tuple[object, list[str]]] = {
     "init_seed": (5, ["--init-seed", "5"]),
     "num_workers": (1, ["--num-workers", "1"]),
     "threads": (1, ["--threads", "1"]),
+    "processes": (2, ["--processes", "2"]),
     "device": ("cpu", ["--device", "cpu"]),
     "resume": ("runs/x/last.pt", ["--resume", "runs/x/last.pt"]),
 }
