@@ -12,9 +12,13 @@ machine's noise falls on all alike:
   timed on rank 0 (a step ends when both have applied the averaged gradients).
 All start from the same weights and take the same batch. Prints the median step
 time, windows per second, the ratio to the baseline and where a step's time goes
-(forward, backward with the gradients' all-reduce, optimiser). With `--json`,
-one JSON line instead: {"variants": {"pepnet-tiny": {"ratio": R, ...}, ...}}.
-Asserts nothing about time: the machine is shared and noisy.
+(forward, backward with the gradients' all-reduce, optimiser), then the floor:
+a step's arithmetic (3x the forward's MACs, model/info.py) at this machine's
+matrix-product speed, and the bytes its operations write (each output once,
+torch's profiler) written and read once at its copy bandwidth, both measured
+in the same run. With `--json`, one JSON line instead:
+{"variants": {"pepnet-tiny": {"ratio": R, ...}, ...}}. Asserts nothing about
+time: the machine is shared and noisy.
 
     python bench/bench_train.py [--steps 7] [--variant pepnet-tiny] [--json]
 """
@@ -92,6 +96,51 @@ def _rank_main(rank: int, variant: str, size: int, port: int, pipes) -> None:
     dist.destroy_process_group()
 
 
+def machine() -> dict[str, float]:
+    """This machine's speed on 2 threads now: an fp32 2048^2 product (GFLOP/s), a 256 MiB copy (GB/s
+    of reads and writes together); the best of 5."""
+    torch.set_num_threads(PROCESSES)
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    src, dst = torch.randn(64 << 20), torch.empty(64 << 20)
+
+    def best(f) -> float:
+        f()
+        times = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            f()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    return {
+        "gflops": 2 * 2048**3 / best(lambda: a @ b) / 1e9,
+        "copy_gbs": 2 * src.numel() * 4 / best(lambda: dst.copy_(src)) / 1e9,
+    }
+
+
+def floor(variant: str, size: int, speed: dict[str, float]) -> dict[str, float]:
+    """The seconds a step's arithmetic takes at the product speed, and its memory traffic at the copy
+    bandwidth (every operation's output written once and read once: fusion could move less)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from pepnet.model.info import count_macs
+
+    torch.set_num_threads(PROCESSES)
+    net, optimiser = network(variant)
+    x, samples, target = batch(variant, size)
+    flops = 2 * 3 * count_macs(net) * size  # forward, and a backward of twice its products
+    step(net, optimiser, x, samples, target, PoseLoss())
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        step(net, optimiser, x, samples, target, PoseLoss())
+    written = sum(e.cpu_memory_usage for e in prof.events() if e.cpu_memory_usage > 0 and not e.cpu_children)
+    return {
+        "gflop": flops / 1e9,
+        "written_gb": written / 1e9,
+        "arithmetic_s": flops / (speed["gflops"] * 1e9),
+        "memory_s": 2 * written / (speed["copy_gbs"] * 1e9),
+    }
+
+
 def measure(variant: str, steps: int, size: int) -> dict[str, list[tuple[float, float, float]]]:
     torch.set_num_threads(PROCESSES)
     x, samples, target = batch(variant, size)
@@ -138,11 +187,15 @@ def main() -> None:
     args = parser.parse_args()
 
     report: dict[str, dict] = {}
+    speed = machine()
     for variant in args.variant or list(VARIANTS):
         times = measure(variant, args.steps, args.batch)
         median = {s: statistics.median(sum(t) for t in ts) for s, ts in times.items()}
+        bound = floor(variant, args.batch, speed)
         report[variant] = {
             "ratio": round(median[BASELINE] / median[DEFAULT], 3),
+            "floor": {k: round(v, 4) for k, v in bound.items()}
+            | {"step_over_floor": round(median[DEFAULT] / max(bound["arithmetic_s"], bound["memory_s"]), 2)},
             "batch": args.batch,
             "steps": args.steps,
             "setups": {
@@ -162,22 +215,33 @@ def main() -> None:
             },
         }
     if args.json:
-        print(json.dumps({"variants": report, "cores": os.cpu_count(), "load": os.getloadavg()[0]}))
+        machine_now = {k: round(v, 1) for k, v in speed.items()}
+        print(json.dumps({"variants": report, "machine": machine_now, "load": os.getloadavg()[0]}))
         return
-    speed = Table(title=f"Training step, B = {args.batch}, 2 cores (median of {args.steps}, interleaved)")
+    table = Table(title=f"Training step, B = {args.batch}, 2 cores (median of {args.steps}, interleaved)")
     for col in ("variant", "set-up", "s / step", "windows / s", "ratio"):
-        speed.add_column(col, justify="right")
+        table.add_column(col, justify="right")
     parts = Table(title="Where a step goes (seconds, median)")
     for col in ("variant", "set-up", "forward", "backward", "optimiser"):
         parts.add_column(col, justify="right")
     for variant, r in report.items():
         for s, v in r["setups"].items():
             cells = f"{v['s_per_step']:.3f}", f"{v['windows_per_s']:.1f}", f"{v['ratio']:.2f}x"
-            speed.add_row(variant, s, *cells)
+            table.add_row(variant, s, *cells)
             parts.add_row(variant, s, *(f"{p:.3f}" for p in v["parts_s"].values()))
     console = Console()
-    console.print(speed)
+    console.print(table)
     console.print(parts)
+    console.print(
+        f"This machine now: {speed['gflops']:.0f} GFLOP/s (fp32 product), {speed['copy_gbs']:.1f} GB/s (copy)"
+    )
+    for variant, r in report.items():
+        f = r["floor"]
+        console.print(
+            f"{variant} floor: {f['gflop']:.1f} GFLOP = {f['arithmetic_s']:.3f} s of arithmetic; "
+            f"{f['written_gb']:.2f} GB written = {f['memory_s']:.3f} s of traffic; "
+            f"the default step is {f['step_over_floor']:.1f}x the larger"
+        )
 
 
 if __name__ == "__main__":
