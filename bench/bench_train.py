@@ -9,7 +9,8 @@ machine's noise falls on all alike:
 - "faster ops, 1 x 2 threads": the same process with model/train_ops.py's forms;
 - "faster ops, 2 x 1 thread": `pepnet train`'s default, two processes of one
   thread with 16 windows each in DistributedDataParallel (gloo on loopback),
-  timed on rank 0 (a step ends when both have applied the averaged gradients).
+  BatchNorm over the whole batch (model/sync_batchnorm.py), timed on rank 0
+  (a step ends when both have applied the averaged gradients).
 All start from the same weights and take the same batch. Prints the median step
 time, windows per second, the ratio to the baseline and where a step's time goes
 (forward, backward with the gradients' all-reduce, optimiser), then the floor:
@@ -38,7 +39,7 @@ import torch.multiprocessing as mp
 from rich.console import Console
 from rich.table import Table
 
-from pepnet.model import train_ops
+from pepnet.model import sync_batchnorm, train_ops
 from pepnet.model.config import VARIANTS
 from pepnet.model.loss import PoseLoss
 from pepnet.model.pepnet import PEPNet
@@ -88,7 +89,7 @@ def _rank_main(rank: int, variant: str, size: int, port: int, pipes) -> None:
     x, samples, target = batch(variant, size)
     part = slice(rank * size // PROCESSES, (rank + 1) * size // PROCESSES)
     net, optimiser = network(variant)
-    model = DistributedDataParallel(net)
+    model = DistributedDataParallel(sync_batchnorm.convert(net))
     mine = (x[part], [(c[part], n[part]) for c, n in samples], target[part])
     conn = pipes[rank]
     while conn.recv():

@@ -27,10 +27,9 @@ scale poorly over threads, so two 1-thread processes step faster than one
 itself, on one machine or several. Each process trains on its share of the
 windows (DistributedSampler) in DistributedDataParallel, gloo on CPU and
 nccl on GPU, and takes batch_size / processes windows of a step, so a step
-is the same batch whatever the processes; BatchNorm's batch statistics are
-those of each process's windows. Rank 0 validates (with every core) and
-writes the checkpoints; BatchNorm's running statistics are rank 0's (DDP
-broadcasts them).
+is the same batch whatever the processes; BatchNorm's statistics are the
+whole batch's (model/sync_batchnorm.py), so a step equals the one-process
+step. Rank 0 validates (with every core) and writes the checkpoints.
 """
 
 from __future__ import annotations
@@ -53,7 +52,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSamp
 from tqdm import tqdm
 
 from pepnet.files import write_bytes_atomic
-from pepnet.model import networks
+from pepnet.model import networks, sync_batchnorm
 from pepnet.model.checkpoint import LabelStats, load_checkpoint, save_checkpoint
 from pepnet.model.data.dataset import WindowDataset
 from pepnet.model.data.samples import batch_samples
@@ -351,6 +350,8 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
     stats = label_stats(splits)
     seed_everything(cfg.run_seed)  # the same initial weights in every process
     network = networks.create(cfg.model, splits[0].sequence.sensor, cfg.num_points, cfg.arch).to(procs.device)
+    if procs.world > 1:
+        network = sync_batchnorm.convert(network)  # the statistics of the whole step's batch
     attach_samples(network, splits)
     # fused: one kernel per step for all parameters instead of a dozen per tensor
     optimiser = torch.optim.Adam(network.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)

@@ -31,9 +31,9 @@ def test_two_gloo_processes_keep_identical_weights(tmp_path: Path) -> None:
 
     w0 = torch.load(out / "rank0.pt", weights_only=True)
     w1 = torch.load(out / "rank1.pt", weights_only=True)
-    params = [k for k in w0 if "running" not in k and "num_batches" not in k]  # BN statistics are rank 0's
-    for k in params:
+    for k in w0:  # BatchNorm's running statistics too: the whole batch's on both (model/sync_batchnorm.py)
         torch.testing.assert_close(w0[k], w1[k], rtol=0, atol=0, msg=f"{k} differs between the ranks")
+    params = [k for k in w0 if "running" not in k and "num_batches" not in k]
 
     seed_everything(0)  # the initialisation train() started from
     start = create("pepnet-tiny", (240, 180), 1024).state_dict()

@@ -1,0 +1,66 @@
+"""One process of tests/test_sync_batchnorm.py, started by torchrun: one float64 training step of
+PEPNet-tiny on this rank's part of a batch in DDP (gloo), then save the averaged gradients and the
+BatchNorm running statistics."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+
+from pepnet.model import sync_batchnorm, train_ops
+from pepnet.model.config import VARIANTS
+from pepnet.model.loss import PoseLoss
+from pepnet.model.pepnet import PEPNet
+
+WINDOWS = 8
+
+
+def batch() -> tuple[torch.Tensor, list, torch.Tensor]:
+    """Random time-ordered windows (float64), their sampling indices and targets."""
+    config = VARIANTS["pepnet-tiny"]
+    pts = np.random.default_rng(0).random((WINDOWS, config.num_points, 3))
+    pts[..., 2] = np.sort(pts[..., 2], axis=1)
+    x = torch.from_numpy(pts)
+    with torch.no_grad():
+        samples = PEPNet(config).sample(x.float())
+    target = torch.randn(WINDOWS, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    return x, samples, target
+
+
+def network() -> PEPNet:
+    """In training mode but for the dropout (its masks depend on how the batch is split)."""
+    torch.manual_seed(0)
+    net = PEPNet(VARIANTS["pepnet-tiny"]).double().train()
+    for m in net.modules():
+        if isinstance(m, torch.nn.Dropout):
+            m.eval()
+    return net
+
+
+def step(model: torch.nn.Module, x: torch.Tensor, samples: list, target: torch.Tensor) -> None:
+    """Forward and backward in the plain forms (oneDNN's products are float32 only)."""
+    with train_ops.plain():
+        PoseLoss()(model(x, samples), target).backward()
+
+
+def saved(net: torch.nn.Module) -> dict[str, torch.Tensor]:
+    state = {f"grad.{k}": p.grad for k, p in net.named_parameters()}
+    return state | {k: v for k, v in net.state_dict().items() if "running" in k}
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo")
+    rank, world = dist.get_rank(), dist.get_world_size()
+    x, samples, target = batch()
+    part = slice(rank * WINDOWS // world, (rank + 1) * WINDOWS // world)
+    net = sync_batchnorm.convert(network())
+    step(DistributedDataParallel(net), x[part], [(c[part], n[part]) for c, n in samples], target[part])
+    torch.save(saved(net), Path(sys.argv[1]) / f"rank{os.environ['RANK']}.pt")
+    dist.destroy_process_group()
