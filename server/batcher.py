@@ -14,6 +14,22 @@ for at most the batch computing, whatever the other clients have queued. Streams
 may fill at most `stream_share` of the queue, so unary calls always find room:
 a stream takes a place (`stream_place`) before it reads a window, and the place
 is free again when the window leaves the queue.
+
+While unary callers are around (a request queued, or one arrived in the last
+UNARY_RECENT_S), batches are short, so that a request waits for at most one
+short batch before its own, whatever the streams send: a batch takes the queued
+requests' windows and as many stream windows as compute in STREAM_EXTRA of an
+idle batch's time (a batch of one window), estimated from the recent batches
+(fixed cost and cost per window, fitted on the last COST_HISTORY batches' sizes
+and compute times). On a CPU, where a window costs most of a batch, a batch with
+requests then takes no stream window and a batch of stream windows alone takes
+one; on a GPU, where the fixed cost dominates, several. After a batch that held
+requests, a batch of stream windows alone first waits GRACE_SHARE of an idle
+batch for a request (a caller that sends its next request as soon as its answer
+came then finds no batch just started). So that requests arriving without a gap
+cannot starve the streams, a batch takes at least one stream window after
+STREAM_TURN batches in a row that took none while streams waited. Without unary
+callers streams get full batches.
 """
 
 from __future__ import annotations
@@ -34,6 +50,11 @@ from pepnet.server.metrics import Metrics
 from pepnet.server.model import Poses, Result
 
 log = logging.getLogger("pepnet.server")
+UNARY_RECENT_S = 60.0  # a unary request this recent keeps the streams' batches short
+GRACE_SHARE = 0.25  # of an idle batch: how long a batch of stream windows alone waits for a request
+COST_HISTORY = 64  # batches whose sizes and compute times give the cost estimate
+STREAM_EXTRA = 0.5  # of an idle batch: the compute stream windows may add to a batch, unary callers around
+STREAM_TURN = 2  # batches in a row without the waiting streams' windows, after which one takes one
 
 
 @dataclass
@@ -64,6 +85,9 @@ class Batcher:
         self._requests: dict[Hashable, deque[_Item]] = {}
         self._streams: dict[Hashable, deque[_Item]] = {}
         self._queued = 0
+        self._unary_at = -UNARY_RECENT_S  # loop time of the last unary request's arrival
+        self._costs: deque[tuple[int, float]] = deque(maxlen=COST_HISTORY)  # (windows, compute s)
+        self._passed_over = 0  # batches in a row that took no stream window while streams waited
         self._wake = asyncio.Event()
         self._closing = False
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pepnet-onnxruntime")
@@ -84,11 +108,11 @@ class Batcher:
             )
         loop = asyncio.get_running_loop()
         now = loop.time()
-        queue = (
-            self._requests.setdefault(object(), deque())
-            if stream is None
-            else self._streams.setdefault(stream, deque())
-        )
+        if stream is None:
+            self._unary_at = now
+            queue = self._requests.setdefault(object(), deque())
+        else:
+            queue = self._streams.setdefault(stream, deque())
         futures = []
         for p in points:
             item = _Item(p, deadline, now, loop.create_future(), stream is not None)
@@ -119,6 +143,7 @@ class Batcher:
 
     async def _work(self) -> None:
         loop = asyncio.get_running_loop()
+        answered_requests = False  # the last batch held request windows
         while True:
             while not self._queued:
                 if self._closing:
@@ -136,18 +161,43 @@ class Batcher:
                     await asyncio.wait_for(self._wake.wait(), remaining)
                 except TimeoutError:
                     break
+            if answered_requests and self._streams and not self._requests:
+                # a unary caller who sends its next request as soon as its answer came finds no
+                # batch of stream windows just started
+                await self._wait_for_request(GRACE_SHARE * self._idle_s())
             batch = self._take(loop.time())
+            answered_requests = any(not item.from_stream for item in batch)
             if batch:
                 await self._compute(batch)
 
+    async def _wait_for_request(self, seconds: float) -> None:
+        """Returns when a unary request is queued, after `seconds`, or when the batcher closes."""
+        loop = asyncio.get_running_loop()
+        until = loop.time() + seconds
+        while not self._requests and not self._closing:
+            remaining = until - loop.time()
+            if remaining <= 0:
+                return
+            self._wake.clear()
+            try:
+                await asyncio.wait_for(self._wake.wait(), remaining)
+            except TimeoutError:
+                return
+
     def _take(self, now: float) -> list[_Item]:
         """Up to max_batch windows, in turns: a request's, a stream's, a request's... (one kind alone
-        when the other has none queued); a source's next turn comes after the others' of its kind."""
+        when the other has none queued, or the streams' room in this batch is used); a source's next
+        turn comes after the others' of its kind."""
         batch: list[_Item] = []
-        taken = 0
+        taken = streamed = 0
+        room = self._stream_room(now, sum(len(q) for q in self._requests.values()))
+        streams_waited = bool(self._streams)
         requests_turn = True
-        while (self._requests or self._streams) and len(batch) < self.max_batch:
-            requests_turn = (requests_turn and bool(self._requests)) or not self._streams
+        while len(batch) < self.max_batch:
+            streams = bool(self._streams) and streamed < room
+            if not (self._requests or streams):
+                break
+            requests_turn = (requests_turn and bool(self._requests)) or not streams
             ring = self._requests if requests_turn else self._streams
             requests_turn = not requests_turn
             source, queue = next(iter(ring.items()))
@@ -162,13 +212,49 @@ class Batcher:
                     item.future.set_exception(passed)
                 else:
                     batch.append(item)
+                    streamed += item.from_stream
                 if item.from_stream:
                     self._places.release()
                     break
             if queue:
                 ring[source] = queue  # to the back of the turn order
         self._count(-taken)
+        if streams_waited:
+            self._passed_over = 0 if streamed else self._passed_over + 1
         return batch
+
+    def _unary_around(self, now: float) -> bool:
+        return bool(self._requests) or now - self._unary_at <= UNARY_RECENT_S
+
+    def _idle_s(self) -> float:
+        """The estimated compute of an idle batch: one window."""
+        fixed, per_window = self._cost()
+        return fixed + per_window
+
+    def _stream_room(self, now: float, unary: int) -> int:
+        """The stream windows the next batch may take, with `unary` request windows queued: all of
+        max_batch without unary callers around; else as many as compute in STREAM_EXTRA of an idle
+        batch's time, and at least one without requests queued or when the streams were passed
+        over STREAM_TURN times."""
+        if not self._unary_around(now):
+            return self.max_batch
+        fixed, per_window = self._cost()
+        room = int(STREAM_EXTRA * (fixed + per_window) / per_window + 1e-9) if per_window > 0 else 0
+        least = 0 if unary and self._passed_over < STREAM_TURN else 1
+        return min(self.max_batch, max(room, least))
+
+    def _cost(self) -> tuple[float, float]:
+        """A batch's compute seconds, fixed and per window, fitted on the recent batches (per window
+        only, when they all had one size); (0, 0) before any batch."""
+        if not self._costs:
+            return 0.0, 0.0
+        sizes, seconds = (np.array(c, dtype=np.float64) for c in zip(*self._costs, strict=True))
+        if sizes.min() == sizes.max():
+            return 0.0, float(np.mean(seconds / sizes))
+        per_window, fixed = np.polyfit(sizes, seconds, 1)
+        mean = float(np.mean(seconds / sizes))
+        # a noisy fit: the cost per window at least 1% of the mean, the fixed cost not negative
+        return max(float(fixed), 0.0), max(float(per_window), 0.01 * mean)
 
     async def _compute(self, batch: list[_Item]) -> None:
         loop = asyncio.get_running_loop()
@@ -184,6 +270,7 @@ class Batcher:
                     item.future.set_exception(ServeError("internal", f"server: the model failed ({err})"))
             return
         compute_s = time.perf_counter() - t0
+        self._costs.append((len(batch), compute_s))
         m = self._metrics
         m.compute_seconds.observe(compute_s)
         m.batch_size.observe(len(batch))

@@ -86,6 +86,11 @@ class PoseModel:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.intra_op_num_threads = intra_op_threads
         options.inter_op_num_threads = inter_op_threads
+        # no memory pattern: with a dynamic batch size onnxruntime plans one more block of memory
+        # for each batch shape it has run twice, and its arena keeps them all (tested: a second
+        # batch of 32 windows of 1024 events took the RSS from 275 to 456 MiB); the warm-up's
+        # biggest batch sizes the arena
+        options.enable_mem_pattern = False
         options.log_severity_level = 3  # onnxruntime's own warnings would break the JSON logs
         try:
             self.session = ort.InferenceSession(str(path), options, providers=list(providers))

@@ -31,9 +31,11 @@ NOT_READING = [
 
 
 class Stalled:
-    """`count` streams (8 per connection) that send `window` as fast as they may and read nothing."""
+    """`count` streams (8 per connection) that send `window` as fast as they may and read nothing;
+    `options`: their channels' (NOT_READING, or grpc's defaults: a client whose 64 KiB window takes
+    hundreds of answers first, so it streams at full rate for a while)."""
 
-    def __init__(self, target: str, window: pb.EventWindow, count: int):
+    def __init__(self, target: str, window: pb.EventWindow, count: int, options=NOT_READING):
         self.stop = threading.Event()
         message = pb.StreamPosesRequest(window=window)
 
@@ -41,7 +43,7 @@ class Stalled:
             while not self.stop.is_set():
                 yield message
 
-        self.channels = [grpc.insecure_channel(target, options=NOT_READING) for _ in range(-(-count // 8))]
+        self.channels = [grpc.insecure_channel(target, options=options) for _ in range(-(-count // 8))]
         self.calls = [
             pb_grpc.PoseServiceStub(self.channels[i // 8]).StreamPoses(requests()) for i in range(count)
         ]
@@ -94,6 +96,36 @@ def test_streams_that_never_read_take_no_queue_room_or_latency_from_other_client
         # (bench/bench_stalled.py measures the tail)
         assert np.median(busy) <= 2 * np.percentile(idle, 99), (idle, busy)
         assert metric(metrics(s), "pepnet_stream_windows_in_flight") <= 16 * 2
+    finally:
+        if stalled is not None:
+            stalled.close()
+        s.stop()
+
+
+def test_streams_at_full_rate_leave_other_clients_short_batches():
+    # grpc's default client window: the server reads these streams' windows for hundreds of answers,
+    # so they keep the queue full; a Predict still waits for at most one short batch before its own
+    s = ServerThread()
+    stalled = None
+    request = pb.PredictRequest(windows=[window_message(W)])
+    try:
+        with grpc.insecure_channel(s.target) as channel:
+            stub = pb_grpc.PoseServiceStub(channel)
+            idle = predict_ms(stub, 20)
+            stalled = Stalled(s.target, window_message(W), 8, options=[("grpc.use_local_subchannel_pool", 1)])
+            wait_until(lambda: metric(metrics(s), "pepnet_queue_depth") >= 32)  # a full batch queued
+            busy, batches = [], []
+            for _ in range(20):
+                t0 = time.perf_counter()
+                (pose,) = stub.Predict(request, timeout=30).poses
+                busy.append((time.perf_counter() - t0) * 1e3)
+                batches.append(pose.batch_size)
+            assert metric(metrics(s), "pepnet_queue_depth") >= 8  # the streams were still sending
+        # the Predict's batch holds its window and the few stream windows that compute in half an idle
+        # batch's time (none to 3 here, by the fitted cost; the old server filled it to max_batch, 32:
+        # each call took 2 batches of 32 windows, 20 times the idle one)
+        assert np.median(batches) <= 4, (batches, busy, idle)
+        assert np.median(busy) <= 2 * np.percentile(idle, 99), (idle, busy)
     finally:
         if stalled is not None:
             stalled.close()

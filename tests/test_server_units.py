@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -99,6 +100,52 @@ def test_expired_and_abandoned_windows_cost_no_compute():
         assert info.value.reason == "deadline"
         await b.close()
         assert model.batches == [1]  # only the first window was computed
+
+    run(main())
+
+
+class CostModel(FakeModel):
+    """A model whose batch costs `fixed` + `per_window` x its windows, in seconds."""
+
+    def __init__(self, fixed: float, per_window: float):
+        super().__init__()
+        self.fixed, self.per_window = fixed, per_window
+
+    def __call__(self, events: np.ndarray) -> Poses:
+        time.sleep(self.fixed + self.per_window * len(events))
+        return super().__call__(events)
+
+
+@pytest.mark.parametrize(
+    "fixed, per_window, most",
+    # CPU-like: a window costs most of a batch (a request alone, or with 1 stream window when the
+    # streams' turn came); GPU-like: half an idle batch's time holds 20 stream windows
+    [(0.002, 0.01, {2}), (0.02, 0.0005, set(range(19, 24)))],
+    ids=["per-window-cost", "fixed-cost"],
+)
+def test_while_a_unary_caller_is_around_batches_take_stream_windows_for_one_idle_batch(
+    fixed, per_window, most
+):
+    async def main() -> None:
+        model = CostModel(fixed, per_window)
+        b = Batcher(model, Metrics(), max_batch=32, max_delay_s=0, queue_size=256, stream_share=1.0)
+        loop = asyncio.get_running_loop()
+        streams = [b.submit([_points(s)] * 24, loop.time() + 30, stream=s) for s in range(8)]
+        await streams[0][0]  # no unary caller yet: a full batch of stream windows
+        assert model.batches == [32]
+        sizes = []
+        for i in range(9):  # one after the other, as soon as the answer came
+            (result,) = await wait_all(b.submit([_points(100 + i)], loop.time() + 30), loop.time() + 30)
+            sizes.append(result.batch_size)
+        for future in (f for futures in streams for f in futures):
+            future.cancel()
+        await b.close()
+        # the first request waits for the full batch computing (no unary caller was around), alone in
+        # its batch (one batch size seen: the cost looks all per window); then the cost is fitted
+        assert sizes[0] == 1 and max(sizes[2:]) in most, (sizes, model.batches)
+        if most == {2}:  # requests without a gap: every third batch still takes a stream window
+            assert sizes[1:].count(2) >= 2, sizes
+        assert max(model.batches[2:]) in most, model.batches
 
     run(main())
 
