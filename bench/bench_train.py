@@ -78,14 +78,16 @@ def step(model, optimiser, x, samples, target, loss_fn) -> tuple[float, float, f
     return t1 - t0, t2 - t1, time.perf_counter() - t2
 
 
-def _rank_main(rank: int, variant: str, size: int, port: int, pipes) -> None:
-    """One process of the DDP set-up: a step on its half of the batch each time it is asked."""
+def _rank_main(rank: int, variant: str, size: int, port: int, pipes, exchange) -> None:
+    """One process of the DDP set-up: a step on its half of the batch each time it is asked, with
+    BatchNorm's statistics gathered as `pepnet train` gathers them (shared memory)."""
     import torch.distributed as dist
     from torch.nn.parallel import DistributedDataParallel
 
     torch.set_num_threads(1)
     os.environ |= {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
     dist.init_process_group("gloo", rank=rank, world_size=PROCESSES)
+    sync_batchnorm.use_local(exchange)
     x, samples, target = batch(variant, size)
     part = slice(rank * size // PROCESSES, (rank + 1) * size // PROCESSES)
     net, optimiser = network(variant)
@@ -148,9 +150,11 @@ def measure(variant: str, steps: int, size: int) -> dict[str, list[tuple[float, 
     loss_fn = PoseLoss()
     single = {setup: network(variant) for setup in (BASELINE, FAST)}
     pipes = [mp.Pipe() for _ in range(PROCESSES)]
+    # held here while the ranks run: its semaphores go with the last reference in this process
+    exchange = sync_batchnorm.LocalExchange(PROCESSES, mp.get_context("spawn"))
     ranks = mp.start_processes(
         _rank_main,
-        args=(variant, size, free_port(), [theirs for _, theirs in pipes]),
+        args=(variant, size, free_port(), [theirs for _, theirs in pipes], exchange),
         nprocs=PROCESSES,
         join=False,
         start_method="spawn",

@@ -7,7 +7,9 @@ the one-process curve in bench/train_curves.py). Here each process gathers
 every part's mean, sum of squared deviations and count (one all_gather of
 2C + 1 numbers) and combines them exactly (Chan's parallel variance), and the
 backward sums the two per-channel gradient terms over the processes (one
-all_reduce of 2C). torch's nn.SyncBatchNorm does the same on GPUs only.
+all_gather of 2C). The passes over the big tensors are torch's own batch-norm
+kernels, plus one in place in the backward. torch's nn.SyncBatchNorm does the
+same on GPUs only.
 
 Why the backward is right under DDP: DDP averages the parameter gradients of
 the processes' losses L_r, i.e. it descends L = mean_r L_r. For x_i on
@@ -22,6 +24,7 @@ to float64 rounding).
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import torch
@@ -31,39 +34,92 @@ from torch.nn.modules.batchnorm import _BatchNorm
 
 
 class _BatchStatistics(torch.autograd.Function):
+    """BatchNorm with the whole batch's statistics, computed by torch's own kernels: the forward
+    normalises with the gathered statistics as evaluation does; the backward takes the training
+    gradient centred on this part's means and moves it to the whole batch's (one pass in place)."""
+
     @staticmethod
     def forward(ctx: Any, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float):
-        dims = [0, *range(2, x.dim())]  # every axis but the channels'
-        shape = [1, -1] + [1] * (x.dim() - 2)
         c = x.shape[1]
         count = x.numel() // c
-        var, mean = torch.var_mean(x, dim=dims, correction=0)
-        mine = torch.cat([mean, var * count, x.new_tensor([count])])  # [2C + 1]
-        parts = [torch.empty_like(mine) for _ in range(dist.get_world_size())]
-        dist.all_gather(parts, mine)
-        gathered = torch.stack(parts)  # [W, 2C + 1]
+        # this part's mean and variance by the kernel BatchNorm's training forward uses (var_mean is
+        # several times slower on CPU)
+        mean, var = torch.batch_norm_update_stats(x, None, None, 0.0)
+        gathered = _gather(torch.cat([mean, var * count, x.new_tensor([count])]))  # [W, 2C + 1]
         counts = gathered[:, -1:]  # [W, 1]
         total = counts.sum()
         mean = (counts * gathered[:, :c]).sum(0) / total
-        m2 = (gathered[:, c : 2 * c] + counts * (gathered[:, :c] - mean) ** 2).sum(0)
-        invstd = torch.rsqrt(m2 / total + eps)
-        xhat = (x - mean.view(shape)) * invstd.view(shape)
-        ctx.save_for_backward(xhat, weight, invstd)
-        ctx.dims, ctx.shape, ctx.total = dims, shape, total
-        unbiased = m2 / (total - 1)  # for the running variance, as BatchNorm keeps it
+        var = (gathered[:, c : 2 * c] + counts * (gathered[:, :c] - mean) ** 2).sum(0) / total
+        y = torch.native_batch_norm(x, weight, bias, mean, var, False, 0.0, eps)[0]
+        ctx.save_for_backward(x, weight, mean, torch.rsqrt(var + eps))
+        ctx.eps, ctx.count, ctx.total = eps, count, total
+        unbiased = var * total / (total - 1)  # for the running variance, as BatchNorm keeps it
         ctx.mark_non_differentiable(mean, unbiased)
-        return xhat * weight.view(shape) + bias.view(shape), mean, unbiased
+        return y, mean, unbiased
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor, *_: Any):
-        xhat, weight, invstd = ctx.saved_tensors
-        c = xhat.shape[1]
-        sums = torch.cat([grad.sum(ctx.dims), (grad * xhat).sum(ctx.dims)])  # [2C]: this part's
-        grad_bias, grad_weight = sums[:c].clone(), sums[c:].clone()
-        dist.all_reduce(sums)
-        mean_g, mean_gxhat = (s.view(ctx.shape) / ctx.total for s in (sums[:c], sums[c:]))
-        grad_x = (grad - mean_g - xhat * mean_gxhat) * (weight * invstd).view(ctx.shape)
+        x, weight, mean, invstd = ctx.saved_tensors
+        c = x.shape[1]
+        shape = [1, -1] + [1] * (x.dim() - 2)
+        grad_x, grad_weight, grad_bias = torch.ops.aten.native_batch_norm_backward(
+            grad.contiguous(), x, weight, None, None, mean, invstd, True, ctx.eps, [True, True, True]
+        )
+        sums = _gather(torch.cat([grad_bias, grad_weight])).sum(0)  # [2C]: the sums of g and g xhat
+        # grad_x = w invstd (g - mean(g) - xhat mean(g xhat)) with this part's means; the whole batch's
+        # differ by w invstd (a + c xhat): an affine function of x per channel
+        a = grad_bias / ctx.count - sums[:c] / ctx.total
+        slope = weight * invstd * invstd * (grad_weight / ctx.count - sums[c:] / ctx.total)
+        grad_x.addcmul_(x, slope.view(shape)).add_((weight * invstd * a - slope * mean).view(shape))
         return grad_x, grad_weight, grad_bias, None
+
+
+class LocalExchange:
+    """Every process's statistics through shared memory and a barrier, for processes of one machine
+    started together (`pepnet train`'s own): made before they start, handed to each, installed there
+    with `use_local`. A gloo collective took 2-3 ms on 2 cores while both computed, 36 of them a
+    PEPNet-tiny step; this takes a barrier's wake-up. Two sets of slots in turns: a process writes a
+    set again only after every other passed the barrier of the call between, so had read it."""
+
+    SLOT = 4096  # numbers per process and call: 2C + 1 for C channels
+    TIMEOUT_S = 300.0
+
+    def __init__(self, world: int, context: Any):
+        self.slots = torch.zeros(2, world, self.SLOT, dtype=torch.float64).share_memory_()
+        self.barrier = context.Barrier(world)
+        self.calls = 0
+
+    def gather(self, t: torch.Tensor, rank: int) -> torch.Tensor:
+        """[W, n]: every process's flat `t` of n numbers, this one's at `rank`."""
+        n = t.numel()
+        if n > self.SLOT:
+            raise ValueError(f"sync_batchnorm: at most {(self.SLOT - 1) // 2} channels, got {t.shape}")
+        slots = self.slots[self.calls % 2]
+        self.calls += 1
+        slots[rank, :n] = t
+        try:
+            self.barrier.wait(self.TIMEOUT_S)
+        except threading.BrokenBarrierError:
+            raise RuntimeError("sync_batchnorm: another training process stopped") from None
+        return slots[:, :n].to(t.dtype, copy=True)
+
+
+_local: LocalExchange | None = None
+
+
+def use_local(exchange: LocalExchange | None) -> None:
+    """This process gathers through `exchange` (None: through the process group, gloo or nccl)."""
+    global _local
+    _local = exchange
+
+
+def _gather(t: torch.Tensor) -> torch.Tensor:
+    """[W, *t.shape]: every process's `t`."""
+    if _local is not None:
+        return _local.gather(t.reshape(-1), dist.get_rank()).view(-1, *t.shape)
+    parts = [torch.empty_like(t) for _ in range(dist.get_world_size())]
+    dist.all_gather(parts, t)  # faster than gloo's all_reduce
+    return torch.stack(parts)
 
 
 class SyncBatchNorm(_BatchNorm):

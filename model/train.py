@@ -288,11 +288,11 @@ def _train_in_processes(cfg: TrainConfig, world: int) -> nn.Module:
     """train(cfg) in `world` local processes of one thread (gloo on loopback); returns last.pt's network."""
     import torch.multiprocessing as mp
 
-    errors = mp.get_context("spawn").SimpleQueue()
+    context = mp.get_context("spawn")
+    errors = context.SimpleQueue()
+    args = (cfg, world, free_port(), errors, sync_batchnorm.LocalExchange(world, context))
     try:
-        mp.start_processes(
-            _process_main, args=(cfg, world, free_port(), errors), nprocs=world, start_method="spawn"
-        )
+        mp.start_processes(_process_main, args=args, nprocs=world, start_method="spawn")
     except mp.ProcessRaisedException:
         if not errors.empty():  # a process's own error (bad data, bad settings), with its message
             usage, message = errors.get()
@@ -301,7 +301,9 @@ def _train_in_processes(cfg: TrainConfig, world: int) -> nn.Module:
     return load_checkpoint(Path(cfg.out) / "last.pt").build_model()
 
 
-def _process_main(rank: int, cfg: TrainConfig, world: int, port: int, errors) -> None:
+def _process_main(
+    rank: int, cfg: TrainConfig, world: int, port: int, errors, exchange: sync_batchnorm.LocalExchange
+) -> None:
     os.environ |= {
         "MASTER_ADDR": "127.0.0.1",
         "MASTER_PORT": str(port),
@@ -309,6 +311,7 @@ def _process_main(rank: int, cfg: TrainConfig, world: int, port: int, errors) ->
         "RANK": str(rank),
         "LOCAL_RANK": str(rank),
     }
+    sync_batchnorm.use_local(exchange)
     try:
         _train_here(cfg, threads=1)
     except Exception as err:
@@ -350,7 +353,7 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
     stats = label_stats(splits)
     seed_everything(cfg.run_seed)  # the same initial weights in every process
     network = networks.create(cfg.model, splits[0].sequence.sensor, cfg.num_points, cfg.arch).to(procs.device)
-    if procs.world > 1:
+    if procs.world > 1 and cfg.sync_batchnorm:
         network = sync_batchnorm.convert(network)  # the statistics of the whole step's batch
     attach_samples(network, splits)
     # fused: one kernel per step for all parameters instead of a dozen per tensor

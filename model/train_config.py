@@ -62,6 +62,11 @@ class TrainConfig:
         "batch_size / processes windows (default: one per core, at most one per 16 windows; "
         "1: one process with `threads` threads). Under torchrun, torchrun's processes.",
     )
+    sync_batchnorm: bool = setting(
+        True,
+        "BatchNorm over the whole step's batch when several processes train (false: each process's "
+        "own windows, faster on CPU for PEPNet-tiny, a different training curve).",
+    )
     threads: int | None = setting(None, "Torch threads of a single process (default: torch's own).")
     device: str = setting("auto", "auto, cpu or cuda.")
     resume: str | None = setting(None, "Continue from a last.pt with its settings (flags override them).")

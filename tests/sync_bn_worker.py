@@ -1,6 +1,7 @@
-"""One process of tests/test_sync_batchnorm.py, started by torchrun: one float64 training step of
-PEPNet-tiny on this rank's part of a batch in DDP (gloo), then save the averaged gradients and the
-BatchNorm running statistics."""
+"""One process of tests/test_sync_batchnorm.py, started by torchrun (statistics gathered by gloo) or
+by torch.multiprocessing (through shared memory): one float64 training step of PEPNet-tiny on this
+rank's part of a batch in DDP, then save the averaged gradients and the BatchNorm running
+statistics."""
 
 from __future__ import annotations
 
@@ -54,13 +55,25 @@ def saved(net: torch.nn.Module) -> dict[str, torch.Tensor]:
     return state | {k: v for k, v in net.state_dict().items() if "running" in k}
 
 
-if __name__ == "__main__":
+def main(out: Path, exchange: sync_batchnorm.LocalExchange | None = None) -> None:
     torch.set_num_threads(1)
     dist.init_process_group("gloo")
+    sync_batchnorm.use_local(exchange)
     rank, world = dist.get_rank(), dist.get_world_size()
     x, samples, target = batch()
     part = slice(rank * WINDOWS // world, (rank + 1) * WINDOWS // world)
     net = sync_batchnorm.convert(network())
     step(DistributedDataParallel(net), x[part], [(c[part], n[part]) for c, n in samples], target[part])
-    torch.save(saved(net), Path(sys.argv[1]) / f"rank{os.environ['RANK']}.pt")
+    torch.save(saved(net), out / f"rank{rank}.pt")
     dist.destroy_process_group()
+
+
+def spawned(rank: int, out: Path, port: int, exchange: sync_batchnorm.LocalExchange) -> None:
+    """A process started by torch.multiprocessing (as `pepnet train` starts its own), gathering
+    through shared memory."""
+    os.environ |= {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "WORLD_SIZE": "2", "RANK": str(rank)}
+    main(out, exchange)
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]))

@@ -9,21 +9,27 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch.multiprocessing as mp
 from client_support import free_port
-from sync_bn_worker import WINDOWS, batch, network, saved, step
+from sync_bn_worker import WINDOWS, batch, network, saved, spawned, step
 
 from pepnet.model import sync_batchnorm
 
 
-def test_two_processes_step_as_one_process_on_the_whole_batch(tmp_path: Path) -> None:
-    cmd = [
-        sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc-per-node=2",
-        "--master-addr=127.0.0.1", f"--master-port={free_port()}",
-        str(Path(__file__).parent / "sync_bn_worker.py"), str(tmp_path),
-    ]  # fmt: skip
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
-    assert run.returncode == 0, run.stderr[-3000:]
+@pytest.mark.parametrize("exchange", ["gloo", "shared memory"])
+def test_two_processes_step_as_one_process_on_the_whole_batch(tmp_path: Path, exchange: str) -> None:
+    if exchange == "gloo":
+        cmd = [
+            sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc-per-node=2",
+            "--master-addr=127.0.0.1", f"--master-port={free_port()}",
+            str(Path(__file__).parent / "sync_bn_worker.py"), str(tmp_path),
+        ]  # fmt: skip
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+        assert run.returncode == 0, run.stderr[-3000:]
+    else:
+        local = sync_batchnorm.LocalExchange(2, mp.get_context("spawn"))
+        mp.start_processes(spawned, args=(tmp_path, free_port(), local), nprocs=2, start_method="spawn")
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(2)]
 
     x, samples, target = batch()
@@ -59,3 +65,12 @@ def test_evaluation_and_a_single_process_take_the_plain_form():
         torch.testing.assert_close(synced.train(mode)(x), reference.train(mode)(x), rtol=0, atol=0)
     with pytest.raises(ValueError, match="at least 2 dimensions"):
         synced[1](torch.randn(4))
+
+
+def test_a_process_that_stops_gathering_is_an_error_not_a_hang():
+    local = sync_batchnorm.LocalExchange(2, mp.get_context("spawn"))
+    local.TIMEOUT_S = 0.2
+    with pytest.raises(RuntimeError, match="another training process stopped"):
+        local.gather(torch.ones(3), rank=0)  # rank 1 never comes
+    with pytest.raises(ValueError, match="at most 2047 channels"):
+        local.gather(torch.ones(5000), rank=0)

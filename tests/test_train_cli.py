@@ -44,6 +44,7 @@ CHANGED: dict[str, tuple[object, list[str]]] = {
     "num_workers": (1, ["--num-workers", "1"]),
     "threads": (1, ["--threads", "1"]),
     "processes": (2, ["--processes", "2"]),
+    "sync_batchnorm": (False, ["--no-sync-batchnorm"]),
     "device": ("cpu", ["--device", "cpu"]),
     "resume": ("runs/x/last.pt", ["--resume", "runs/x/last.pt"]),
 }
