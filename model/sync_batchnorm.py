@@ -134,11 +134,13 @@ class SyncBatchNorm(_BatchNorm):
         if not (self.training and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
         y, mean, var = _BatchStatistics.apply(x, self.weight, self.bias, self.eps)
+        running_mean, running_var, tracked = self.running_mean, self.running_var, self.num_batches_tracked
+        assert running_mean is not None and running_var is not None and tracked is not None  # convert()'s
         with torch.no_grad():
-            self.num_batches_tracked += 1
-            factor = self.momentum if self.momentum is not None else 1 / int(self.num_batches_tracked)
-            self.running_mean.lerp_(mean, factor)
-            self.running_var.lerp_(var, factor)
+            tracked.add_(1)
+            factor = self.momentum if self.momentum is not None else 1 / int(tracked)
+            running_mean.lerp_(mean, factor)
+            running_var.lerp_(var, factor)
         return y
 
 
