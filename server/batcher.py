@@ -51,7 +51,7 @@ from pepnet.server.model import Poses, Result
 
 log = logging.getLogger("pepnet.server")
 UNARY_RECENT_S = 60.0  # a unary request this recent keeps the streams' batches short
-GRACE_SHARE = 0.25  # of an idle batch: how long a batch of stream windows alone waits for a request
+GRACE_SHARE = 0.5  # of an idle batch: how long a batch of stream windows alone waits for a request
 COST_HISTORY = 64  # batches whose sizes and compute times give the cost estimate
 STREAM_EXTRA = 0.5  # of an idle batch: the compute stream windows may add to a batch, unary callers around
 STREAM_TURN = 2  # batches in a row without the waiting streams' windows, after which one takes one
