@@ -4,12 +4,13 @@ Each process of a DDP step holds a part of the batch; a plain BatchNorm
 normalises with its own part's statistics, so a step of 2 processes x 16
 windows is not the step of 32 windows (its training loss ran 0.04-0.05 above
 the one-process curve in bench/train_curves.py). Here each process gathers
-every part's mean, sum of squared deviations and count (one all_gather of
-2C + 1 numbers) and combines them exactly (Chan's parallel variance), and the
-backward sums the two per-channel gradient terms over the processes (one
-all_gather of 2C). The passes over the big tensors are torch's own batch-norm
-kernels, plus one in place in the backward. torch's nn.SyncBatchNorm does the
-same on GPUs only.
+every part's mean, sum of squared deviations and count (2C + 1 numbers) and
+combines them exactly (Chan's parallel variance), and the backward sums the
+two per-channel gradient terms over the processes (2C numbers): through
+shared memory among `pepnet train`'s own processes (LocalExchange), an
+all_gather of the process group otherwise. The passes over the big tensors
+are torch's own batch-norm kernels, plus two in place in the backward.
+torch's nn.SyncBatchNorm does the same on GPUs only.
 
 Why the backward is right under DDP: DDP averages the parameter gradients of
 the processes' losses L_r, i.e. it descends L = mean_r L_r. For x_i on
