@@ -215,9 +215,14 @@ class Processes:
         return self.rank == 0
 
 
+def _on_cuda(device: str) -> bool:
+    """Whether a run with the `device` setting trains on a GPU."""
+    return torch.cuda.is_available() if device == "auto" else device == "cuda"
+
+
 def start_processes(device: str) -> Processes:
     """This process's place: one process, or one of torchrun's (WORLD_SIZE, RANK, LOCAL_RANK set)."""
-    cuda = torch.cuda.is_available() if device == "auto" else device == "cuda"
+    cuda = _on_cuda(device)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world == 1:
         return Processes(device=torch.device("cuda" if cuda else "cpu"))
@@ -277,7 +282,7 @@ def local_processes(cfg: TrainConfig) -> int:
     only) with at least 16 windows each, a divisor of the batch so that each takes as many."""
     if cfg.processes is not None:
         return cfg.processes
-    if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
+    if _on_cuda(cfg.device):
         return 1
     cores = len(os.sched_getaffinity(0))
     fits = [n for n in range(2, cores + 1) if cfg.batch_size % n == 0 and cfg.batch_size // n >= 16]

@@ -87,6 +87,7 @@ class Batcher:
         self._queued = 0
         self._unary_at = -UNARY_RECENT_S  # loop time of the last unary request's arrival
         self._costs: deque[tuple[int, float]] = deque(maxlen=COST_HISTORY)  # (windows, compute s)
+        self._fixed_s = self._per_window_s = 0.0  # a batch's cost fitted on _costs (0 before any)
         self._passed_over = 0  # batches in a row that took no stream window while streams waited
         self._wake = asyncio.Event()
         self._closing = False
@@ -152,29 +153,21 @@ class Batcher:
                 await self._wake.wait()
             sources = (*self._requests.values(), *self._streams.values())
             close_at = min(q[0].enqueued for q in sources) + self.max_delay_s
-            while self._queued < self.max_batch and not self._closing:
-                remaining = close_at - loop.time()
-                if remaining <= 0:
-                    break
-                self._wake.clear()
-                try:
-                    await asyncio.wait_for(self._wake.wait(), remaining)
-                except TimeoutError:
-                    break
+            await self._wait_until(lambda: self._queued >= self.max_batch, close_at)
             if answered_requests and self._streams and not self._requests:
                 # a unary caller who sends its next request as soon as its answer came finds no
                 # batch of stream windows just started
-                await self._wait_for_request(GRACE_SHARE * self._idle_s())
+                idle_s = self._fixed_s + self._per_window_s
+                await self._wait_until(lambda: bool(self._requests), loop.time() + GRACE_SHARE * idle_s)
             batch = self._take(loop.time())
             answered_requests = any(not item.from_stream for item in batch)
             if batch:
                 await self._compute(batch)
 
-    async def _wait_for_request(self, seconds: float) -> None:
-        """Returns when a unary request is queued, after `seconds`, or when the batcher closes."""
+    async def _wait_until(self, done: Callable[[], bool], until: float) -> None:
+        """Returns when `done()` holds, at loop time `until`, or when the batcher closes."""
         loop = asyncio.get_running_loop()
-        until = loop.time() + seconds
-        while not self._requests and not self._closing:
+        while not done() and not self._closing:
             remaining = until - loop.time()
             if remaining <= 0:
                 return
@@ -226,11 +219,6 @@ class Batcher:
     def _unary_around(self, now: float) -> bool:
         return bool(self._requests) or now - self._unary_at <= UNARY_RECENT_S
 
-    def _idle_s(self) -> float:
-        """The estimated compute of an idle batch: one window."""
-        fixed, per_window = self._cost()
-        return fixed + per_window
-
     def _stream_room(self, now: float, unary: int) -> int:
         """The stream windows the next batch may take, with `unary` request windows queued: all of
         max_batch without unary callers around; else as many as compute in STREAM_EXTRA of an idle
@@ -238,23 +226,22 @@ class Batcher:
         over STREAM_TURN times."""
         if not self._unary_around(now):
             return self.max_batch
-        fixed, per_window = self._cost()
+        fixed, per_window = self._fixed_s, self._per_window_s
         room = int(STREAM_EXTRA * (fixed + per_window) / per_window + 1e-9) if per_window > 0 else 0
         least = 0 if unary and self._passed_over < STREAM_TURN else 1
         return min(self.max_batch, max(room, least))
 
-    def _cost(self) -> tuple[float, float]:
+    def _fit_cost(self) -> None:
         """A batch's compute seconds, fixed and per window, fitted on the recent batches (per window
-        only, when they all had one size); (0, 0) before any batch."""
-        if not self._costs:
-            return 0.0, 0.0
+        only, when they all had one size)."""
         sizes, seconds = (np.array(c, dtype=np.float64) for c in zip(*self._costs, strict=True))
-        if sizes.min() == sizes.max():
-            return 0.0, float(np.mean(seconds / sizes))
-        per_window, fixed = np.polyfit(sizes, seconds, 1)
         mean = float(np.mean(seconds / sizes))
+        if sizes.min() == sizes.max():
+            self._fixed_s, self._per_window_s = 0.0, mean
+            return
+        per_window, fixed = np.polyfit(sizes, seconds, 1)
         # a noisy fit: the cost per window at least 1% of the mean, the fixed cost not negative
-        return max(float(fixed), 0.0), max(float(per_window), 0.01 * mean)
+        self._fixed_s, self._per_window_s = max(float(fixed), 0.0), max(float(per_window), 0.01 * mean)
 
     async def _compute(self, batch: list[_Item]) -> None:
         loop = asyncio.get_running_loop()
@@ -271,6 +258,7 @@ class Batcher:
             return
         compute_s = time.perf_counter() - t0
         self._costs.append((len(batch), compute_s))
+        self._fit_cost()
         m = self._metrics
         m.compute_seconds.observe(compute_s)
         m.batch_size.observe(len(batch))

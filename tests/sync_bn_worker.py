@@ -9,9 +9,9 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
+from support import random_windows
 from torch.nn.parallel import DistributedDataParallel
 
 from pepnet.model import sync_batchnorm, train_ops
@@ -25,11 +25,10 @@ WINDOWS = 8
 def batch() -> tuple[torch.Tensor, list, torch.Tensor]:
     """Random time-ordered windows (float64), their sampling indices and targets."""
     config = VARIANTS["pepnet-tiny"]
-    pts = np.random.default_rng(0).random((WINDOWS, config.num_points, 3))
-    pts[..., 2] = np.sort(pts[..., 2], axis=1)
-    x = torch.from_numpy(pts)
+    x = torch.from_numpy(random_windows(WINDOWS, config.num_points))
     with torch.no_grad():
-        samples = PEPNet(config).sample(x.float())
+        samples = PEPNet(config).sample(x)
+    x = x.double()
     target = torch.randn(WINDOWS, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     return x, samples, target
 
