@@ -39,7 +39,7 @@ import torch.multiprocessing as mp
 from rich.console import Console
 from rich.table import Table
 
-from pepnet.model import sync_batchnorm, train_ops
+from pepnet.model import memory, sync_batchnorm, train_ops
 from pepnet.model.config import VARIANTS
 from pepnet.model.loss import PoseLoss
 from pepnet.model.pepnet import PEPNet
@@ -78,25 +78,35 @@ def step(model, optimiser, x, samples, target, loss_fn) -> tuple[float, float, f
     return t1 - t0, t2 - t1, time.perf_counter() - t2
 
 
-def _rank_main(rank: int, variant: str, size: int, port: int, pipes, exchange) -> None:
-    """One process of the DDP set-up: a step on its half of the batch each time it is asked, with
-    BatchNorm's statistics gathered as `pepnet train` gathers them (shared memory)."""
+def _worker(rank: int, setup: str, variant: str, size: int, port: int, pipes, exchange) -> None:
+    """One process of a set-up: a step each time it is asked. The baseline runs as 075a600 ran (2
+    threads, the plain forms, glibc's default allocator); the others as `pepnet train` runs now,
+    keeping freed memory (model/memory.py), and the default in DDP with BatchNorm's statistics
+    gathered through shared memory."""
     import torch.distributed as dist
     from torch.nn.parallel import DistributedDataParallel
 
-    torch.set_num_threads(1)
-    os.environ |= {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
-    dist.init_process_group("gloo", rank=rank, world_size=PROCESSES)
-    sync_batchnorm.use_local(exchange)
     x, samples, target = batch(variant, size)
-    part = slice(rank * size // PROCESSES, (rank + 1) * size // PROCESSES)
     net, optimiser = network(variant)
-    model = DistributedDataParallel(sync_batchnorm.convert(net))
-    mine = (x[part], [(c[part], n[part]) for c, n in samples], target[part])
+    model: torch.nn.Module = net
+    if setup != BASELINE:
+        memory.keep_freed_memory()
+    if setup == DEFAULT:
+        torch.set_num_threads(1)
+        os.environ |= {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+        dist.init_process_group("gloo", rank=rank, world_size=PROCESSES)
+        sync_batchnorm.use_local(exchange)
+        part = slice(rank * size // PROCESSES, (rank + 1) * size // PROCESSES)
+        model = DistributedDataParallel(sync_batchnorm.convert(net))
+        x, samples, target = x[part], [(c[part], n[part]) for c, n in samples], target[part]
+    else:
+        torch.set_num_threads(PROCESSES)
     conn = pipes[rank]
-    while conn.recv():
-        conn.send(step(model, optimiser, *mine, PoseLoss()))
-    dist.destroy_process_group()
+    with train_ops.plain() if setup == BASELINE else contextlib.nullcontext():
+        while conn.recv():
+            conn.send(step(model, optimiser, x, samples, target, PoseLoss()))
+    if setup == DEFAULT:
+        dist.destroy_process_group()
 
 
 def machine() -> dict[str, float]:
@@ -145,31 +155,25 @@ def floor(variant: str, size: int, speed: dict[str, float]) -> dict[str, float]:
 
 
 def measure(variant: str, steps: int, size: int) -> dict[str, list[tuple[float, float, float]]]:
-    torch.set_num_threads(PROCESSES)
-    x, samples, target = batch(variant, size)
-    loss_fn = PoseLoss()
-    single = {setup: network(variant) for setup in (BASELINE, FAST)}
-    pipes = [mp.Pipe() for _ in range(PROCESSES)]
+    """Each set-up in processes of its own (the allocator is a process's), stepped in turns."""
+    context = mp.get_context("spawn")
     # held here while the ranks run: its semaphores go with the last reference in this process
-    exchange = sync_batchnorm.LocalExchange(PROCESSES, mp.get_context("spawn"))
-    ranks = mp.start_processes(
-        _rank_main,
-        args=(variant, size, free_port(), [theirs for _, theirs in pipes], exchange),
-        nprocs=PROCESSES,
-        join=False,
-        start_method="spawn",
-    )
-    mine = [ours for ours, _ in pipes]
+    exchange = sync_batchnorm.LocalExchange(PROCESSES, context)
+    conns, workers = {}, []
+    for setup, nprocs in ((BASELINE, 1), (FAST, 1), (DEFAULT, PROCESSES)):
+        pipes = [context.Pipe() for _ in range(nprocs)]
+        args = (setup, variant, size, free_port(), [theirs for _, theirs in pipes], exchange)
+        workers.append(
+            mp.start_processes(_worker, args=args, nprocs=nprocs, join=False, start_method="spawn")
+        )
+        conns[setup] = [ours for ours, _ in pipes]
 
     def run(setup: str) -> tuple[float, float, float]:
-        if setup == DEFAULT:
-            for conn in mine:
-                conn.send(True)
-            return max((conn.recv() for conn in mine), key=sum)  # the step ends with the slower rank
-        with train_ops.plain() if setup == BASELINE else contextlib.nullcontext():
-            return step(*single[setup], x, samples, target, loss_fn)
+        for conn in conns[setup]:
+            conn.send(True)
+        return max((conn.recv() for conn in conns[setup]), key=sum)  # a step ends with the slower rank
 
-    times: dict[str, list[tuple[float, float, float]]] = {s: [] for s in (BASELINE, FAST, DEFAULT)}
+    times: dict[str, list[tuple[float, float, float]]] = {s: [] for s in conns}
     try:
         for setup in times:
             run(setup)  # warm-up
@@ -177,9 +181,11 @@ def measure(variant: str, steps: int, size: int) -> dict[str, list[tuple[float, 
             for setup in times:
                 times[setup].append(run(setup))
     finally:
-        for conn in mine:
-            conn.send(False)
-        ranks.join()
+        for setup_conns in conns.values():
+            for conn in setup_conns:
+                conn.send(False)
+        for w in workers:
+            w.join()
     return times
 
 

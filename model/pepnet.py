@@ -11,30 +11,40 @@ Output: [B, 6] standardised (translation xyz, Euler xyz).
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from pepnet.model import train_ops
+from pepnet.model import folded_bn, train_ops
 from pepnet.model.config import PEPNetConfig
 from pepnet.model.sampling import Samples, gather_points, sample_stages, weigh_time
 
 
 class LinearBN(nn.Module):
-    """Linear + BatchNorm over the last (channel) axis of a tensor of any rank."""
+    """relu?(BatchNorm(Linear(x)) + residual?) over the last (channel) axis of a tensor of any rank."""
 
     def __init__(self, d_in: int, d_out: int):
         super().__init__()
         self.linear = nn.Linear(d_in, d_out)
         self.bn = nn.BatchNorm1d(d_out)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, relu: bool = False, residual: torch.Tensor | None = None
+    ) -> torch.Tensor:
         shape = x.shape
         flat = x.reshape(-1, shape[-1])
-        if self.training and train_ops.enabled():
-            y = train_ops.linear(flat, self.linear.weight, self.linear.bias)
-        else:
-            y = self.linear(flat)
-        return self.bn(y).reshape(*shape[:-1], -1)
+        res = None if residual is None else residual.reshape(flat.shape[0], -1)
+        fast = self.training and train_ops.enabled()
+        # Folding BatchNorm into the product costs x^T x, I^2 products per row against the layer's
+        # I x O: worth it for the widening layers, where it saves the passes over the wide output
+        if fast and self.linear.in_features < self.linear.out_features:
+            return folded_bn.linear_bn(flat, self.linear, self.bn, relu, res).reshape(*shape[:-1], -1)
+        y = self.bn(
+            train_ops.linear(flat, self.linear.weight, self.linear.bias) if fast else self.linear(flat)
+        )
+        if res is not None:
+            y = res + y
+        if relu:
+            y = y.relu_()  # in place: these tensors are the largest of a training step
+        return y.reshape(*shape[:-1], -1)
 
 
 class ResidualBlock(nn.Module):
@@ -47,8 +57,7 @@ class ResidualBlock(nn.Module):
         self.expand = LinearBN(hidden, d)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # In place where autograd allows it: these tensors are the largest of a training step.
-        return (x + self.expand(F.relu(self.reduce(x), inplace=True))).relu_()
+        return self.expand(self.reduce(x, relu=True), relu=True, residual=x)
 
 
 class GeometricAffine(nn.Module):
@@ -140,7 +149,7 @@ class Stage(nn.Module):
             offsets = gather_points(xyz, neighbours) - gather_points(xyz, centre_idx).unsqueeze(2)
             x = torch.cat([x, offsets], dim=-1)  # [B, S, K, 2C + 3]
         if self.transfer is not None:
-            x = F.relu(self.transfer(x))  # [B, S, K, D]
+            x = self.transfer(x, relu=True)  # [B, S, K, D]
         x = self.local(x)
         x, _ = self.pool(x)  # [B, S, D]
         return self.glob(x)

@@ -46,7 +46,7 @@ class _BatchStatistics(torch.autograd.Function):
         # this part's mean and variance by the kernel BatchNorm's training forward uses (var_mean is
         # several times slower on CPU)
         mean, var = torch.batch_norm_update_stats(x, None, None, 0.0)
-        gathered = _gather(torch.cat([mean, var * count, x.new_tensor([count])]))  # [W, 2C + 1]
+        gathered = gather(torch.cat([mean, var * count, x.new_tensor([count])]))  # [W, 2C + 1]
         counts = gathered[:, -1:]  # [W, 1]
         total = counts.sum()
         mean = (counts * gathered[:, :c]).sum(0) / total
@@ -66,7 +66,7 @@ class _BatchStatistics(torch.autograd.Function):
         grad_x, grad_weight, grad_bias = torch.ops.aten.native_batch_norm_backward(
             grad.contiguous(), x, weight, None, None, mean, invstd, True, ctx.eps, [True, True, True]
         )
-        sums = _gather(torch.cat([grad_bias, grad_weight])).sum(0)  # [2C]: the sums of g and g xhat
+        sums = gather(torch.cat([grad_bias, grad_weight])).sum(0)  # [2C]: the sums of g and g xhat
         # grad_x = w invstd (g - mean(g) - xhat mean(g xhat)) with this part's means; the whole batch's
         # differ by w invstd (a + c xhat): an affine function of x per channel
         a = grad_bias / ctx.count - sums[:c] / ctx.total
@@ -82,7 +82,9 @@ class LocalExchange:
     PEPNet-tiny step; this takes a barrier's wake-up. Two sets of slots in turns: a process writes a
     set again only after every other passed the barrier of the call between, so had read it."""
 
-    SLOT = 4096  # numbers per process and call: 2C + 1 for C channels
+    # numbers per process and call: 2C + 1 for a BatchNorm of C channels, I + I^2 + 1 for a folded
+    # LinearBN of I inputs (model/folded_bn.py), I up to 256 in PEPNet
+    SLOT = 1 << 17
     TIMEOUT_S = 300.0
 
     def __init__(self, world: int, context: Any):
@@ -94,7 +96,7 @@ class LocalExchange:
         """[W, n]: every process's flat `t` of n numbers, this one's at `rank`."""
         n = t.numel()
         if n > self.SLOT:
-            raise ValueError(f"sync_batchnorm: at most {(self.SLOT - 1) // 2} channels, got {t.shape}")
+            raise ValueError(f"sync_batchnorm: at most {self.SLOT} numbers per exchange, got {n}")
         slots = self.slots[self.calls % 2]
         self.calls += 1
         slots[rank, :n] = t
@@ -114,7 +116,7 @@ def use_local(exchange: LocalExchange | None) -> None:
     _local = exchange
 
 
-def _gather(t: torch.Tensor) -> torch.Tensor:
+def gather(t: torch.Tensor) -> torch.Tensor:
     """[W, *t.shape]: every process's `t`."""
     if _local is not None:
         return _local.gather(t.reshape(-1), dist.get_rank()).view(-1, *t.shape)
@@ -132,17 +134,30 @@ class SyncBatchNorm(_BatchNorm):
             raise ValueError(f"SyncBatchNorm: expected at least 2 dimensions, got {x.dim()}")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not (self.training and dist.is_initialized() and dist.get_world_size() > 1):
+        if not synchronised(self):
             return super().forward(x)
         y, mean, var = _BatchStatistics.apply(x, self.weight, self.bias, self.eps)
-        running_mean, running_var, tracked = self.running_mean, self.running_var, self.num_batches_tracked
-        assert running_mean is not None and running_var is not None and tracked is not None  # convert()'s
-        with torch.no_grad():
-            tracked.add_(1)
-            factor = self.momentum if self.momentum is not None else 1 / int(tracked)
-            running_mean.lerp_(mean, factor)
-            running_var.lerp_(var, factor)
+        update_running(self, mean, var)
         return y
+
+
+def synchronised(bn: nn.Module) -> bool:
+    """Whether `bn` takes the whole data-parallel batch's statistics now: a SyncBatchNorm in training
+    in a process group of several."""
+    return (
+        isinstance(bn, SyncBatchNorm) and bn.training and dist.is_initialized() and dist.get_world_size() > 1
+    )
+
+
+def update_running(bn: _BatchNorm, mean: torch.Tensor, var: torch.Tensor) -> None:
+    """BatchNorm's update of its running statistics from a batch's mean and unbiased variance."""
+    running_mean, running_var, tracked = bn.running_mean, bn.running_var, bn.num_batches_tracked
+    assert running_mean is not None and running_var is not None and tracked is not None
+    with torch.no_grad():
+        tracked.add_(1)
+        factor = bn.momentum if bn.momentum is not None else 1 / int(tracked)
+        running_mean.lerp_(mean, factor)
+        running_var.lerp_(var, factor)
 
 
 def convert(module: nn.Module) -> nn.Module:

@@ -5,6 +5,7 @@ statistics."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -43,9 +44,12 @@ def network() -> PEPNet:
     return net
 
 
-def step(model: torch.nn.Module, x: torch.Tensor, samples: list, target: torch.Tensor) -> None:
-    """Forward and backward in the plain forms (oneDNN's products are float32 only)."""
-    with train_ops.plain():
+def step(
+    model: torch.nn.Module, x: torch.Tensor, samples: list, target: torch.Tensor, fast: bool = True
+) -> None:
+    """Forward and backward, in the training forms (as `pepnet train` takes them; float64 runs their
+    products through torch's own) or the plain ones."""
+    with contextlib.nullcontext() if fast else train_ops.plain():
         PoseLoss()(model(x, samples), target).backward()
 
 

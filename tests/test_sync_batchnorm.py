@@ -1,4 +1,6 @@
-"""A data-parallel step with the whole batch's BatchNorm statistics is the one-process step."""
+"""A data-parallel step with the whole batch's BatchNorm statistics is the one-process step: the
+processes take the training forms (model/folded_bn.py's widening layers, SyncBatchNorm's), the
+reference the plain ones."""
 
 from __future__ import annotations
 
@@ -34,13 +36,13 @@ def test_two_processes_step_as_one_process_on_the_whole_batch(tmp_path: Path, ex
 
     x, samples, target = batch()
     whole = network()
-    step(whole, x, samples, target)
+    step(whole, x, samples, target, fast=False)  # the processes took the faster forms
     expected = saved(whole)
     # each process's own statistics (a plain BatchNorm per part): what the synchronised form replaces
     parts = []
     for part in (slice(0, WINDOWS // 2), slice(WINDOWS // 2, WINDOWS)):
         net = network()
-        step(net, x[part], [(c[part], n[part]) for c, n in samples], target[part])
+        step(net, x[part], [(c[part], n[part]) for c, n in samples], target[part], fast=False)
         parts.append(saved(net))
 
     assert set(ranks[0]) == set(expected)
@@ -72,5 +74,5 @@ def test_a_process_that_stops_gathering_is_an_error_not_a_hang():
     local.TIMEOUT_S = 0.2
     with pytest.raises(RuntimeError, match="another training process stopped"):
         local.gather(torch.ones(3), rank=0)  # rank 1 never comes
-    with pytest.raises(ValueError, match="at most 2047 channels"):
-        local.gather(torch.ones(5000), rank=0)
+    with pytest.raises(ValueError, match=f"at most {local.SLOT} numbers per exchange, got {local.SLOT + 1}"):
+        local.gather(torch.ones(local.SLOT + 1), rank=0)
