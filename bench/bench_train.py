@@ -1,16 +1,20 @@
 """Training step of both variants: the trainer of commit 075a600 against the trainer as it is.
 
 One training step (forward, backward, Adam) at B = 32 on 2 cores, per variant,
-in three set-ups measured in one run, interleaved step by step so that the
+in three set-ups measured in one run, each in processes of its own (the C
+allocator's settings are a process's), stepped in turns so that the
 machine's noise falls on all alike:
 - "075a600": the step as it was (the baseline): one process with 2 threads,
   the indices cached, fp32, the plain operations (`train_ops.plain()`: the
-  forms evaluation and the export use, unchanged since);
-- "faster ops, 1 x 2 threads": the same process with model/train_ops.py's forms;
+  forms evaluation and the export use, unchanged since), glibc's default
+  allocator;
+- "faster ops, 1 x 2 threads": one process with the training forms
+  (model/train_ops.py, model/folded_bn.py) and the freed memory kept
+  (model/memory.py);
 - "faster ops, 2 x 1 thread": `pepnet train`'s default, two processes of one
   thread with 16 windows each in DistributedDataParallel (gloo on loopback),
-  BatchNorm over the whole batch (model/sync_batchnorm.py), timed on rank 0
-  (a step ends when both have applied the averaged gradients).
+  BatchNorm over the whole batch (model/sync_batchnorm.py), the freed memory
+  kept; a step ends when both have applied the averaged gradients.
 All start from the same weights and take the same batch. Prints the median step
 time, windows per second, the ratio to the baseline and where a step's time goes
 (forward, backward with the gradients' all-reduce, optimiser), then the floor:

@@ -34,8 +34,10 @@ class LinearBN(nn.Module):
         res = None if residual is None else residual.reshape(flat.shape[0], -1)
         fast = self.training and train_ops.enabled()
         # Folding BatchNorm into the product costs x^T x, I^2 products per row against the layer's
-        # I x O: worth it for the widening layers, where it saves the passes over the wide output
-        if fast and self.linear.in_features < self.linear.out_features:
+        # I x O: worth it for the widening layers, where it saves the passes over the wide output.
+        # Its variance from x^T x needs fp32 or better: not under bf16 autocast.
+        widening = self.linear.in_features < self.linear.out_features
+        if fast and widening and not torch.is_autocast_enabled(x.device.type):
             return folded_bn.linear_bn(flat, self.linear, self.bn, relu, res).reshape(*shape[:-1], -1)
         y = self.bn(
             train_ops.linear(flat, self.linear.weight, self.linear.bias) if fast else self.linear(flat)

@@ -87,7 +87,8 @@ def test_folded_form_in_float32_is_as_close_to_float64_as_the_plain_form(make, d
 
 
 def test_only_widening_layers_fold(monkeypatch: pytest.MonkeyPatch) -> None:
-    """x^T x costs I^2 products a row: the folded form pays for layers with I < O only."""
+    """x^T x costs I^2 products a row: the folded form pays for layers with I < O only, in training
+    at fp32 or fp64."""
     folded: list[tuple[int, int]] = []
     original = folded_bn.linear_bn
 
@@ -103,6 +104,9 @@ def test_only_widening_layers_fold(monkeypatch: pytest.MonkeyPatch) -> None:
     with torch.no_grad():
         block.eval()(features(256, 32))
     assert folded == []  # evaluation keeps BatchNorm's own form
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        block.train()(features(256, 32))
+    assert folded == []  # and so does bf16 (the variance from x^T x needs fp32's digits)
 
 
 FAULTS = """
