@@ -7,7 +7,8 @@ var(y)_j = w_j^T cov(x) w_j. Known before y is, they fold into the product:
 and oneDNN applies the ReLU, or the residual add, in the same pass. The
 training forward so writes one tensor where Linear, BatchNorm, the add and
 ReLU wrote up to four, and stores none of y or BN's output for the backward;
-it reads x twice for its moments (its sum, and x^T x: I x I products per row).
+it reads x twice for its moments (its sum, and x^T x: I x I products per row,
+against the layer's I x O, so model/pepnet.py folds the widening layers only).
 
 The backward is BatchNorm's gradient written in the same moments. With dz the
 gradient at the output (through the ReLU's mask, which the output holds),
@@ -81,6 +82,7 @@ def _fold(
     x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
     eps: float, sync: bool,
 ) -> _Fold:  # fmt: skip
+    """x's moments (the whole batch's when `sync`), y's batch statistics from them, the folded weights."""
     rows, i = x.shape  # x [M, I]
     sx, sxx = x.sum(0).double(), (x.t() @ x).double()  # [I], [I, I]
     moments = torch.cat([sx, sxx.flatten(), sx.new_tensor([rows])])

@@ -11,6 +11,7 @@ Output: [B, 6] standardised (translation xyz, Euler xyz).
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from pepnet.model import folded_bn, train_ops
@@ -59,7 +60,11 @@ class ResidualBlock(nn.Module):
         self.expand = LinearBN(hidden, d)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.expand(self.reduce(x, relu=True), relu=True, residual=x)
+        if self.training and train_ops.enabled():  # the residual add in the expand layer's product
+            return self.expand(self.reduce(x, relu=True), relu=True, residual=x)
+        # Plain calls: the export swaps both layers for Linears with BatchNorm folded in
+        # (export/rewrites.py). In place where autograd allows it: the step's largest tensors.
+        return (x + self.expand(F.relu(self.reduce(x), inplace=True))).relu_()
 
 
 class GeometricAffine(nn.Module):
