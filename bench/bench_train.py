@@ -90,11 +90,11 @@ def _worker(rank: int, setup: str, variant: str, size: int, port: int, pipes, ex
     import torch.distributed as dist
     from torch.nn.parallel import DistributedDataParallel
 
+    if setup != BASELINE:
+        memory.keep_freed_memory()  # first, as `pepnet train` does
     x, samples, target = batch(variant, size)
     net, optimiser = network(variant)
     model: torch.nn.Module = net
-    if setup != BASELINE:
-        memory.keep_freed_memory()
     if setup == DEFAULT:
         torch.set_num_threads(1)
         os.environ |= {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}

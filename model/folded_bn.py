@@ -37,26 +37,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from pepnet.model import sync_batchnorm
-
-_onednn = torch.backends.mkldnn.is_available()
-
-
-def _product(
-    x: torch.Tensor,
-    weight: torch.Tensor,
-    bias: torch.Tensor,
-    relu: bool = False,
-    residual: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """relu?(x [M, I] @ weight [O, I]^T + bias + residual?): oneDNN's product with its post-ops on CPU."""
-    if _onednn and x.device.type == "cpu" and x.dtype == torch.float32:
-        if residual is None:
-            return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu" if relu else "none", [], "")
-        out = torch.ops.mkldnn._linear_pointwise.binary(x, residual, weight, bias, "add")
-    else:
-        out = torch.addmm(bias if residual is None else residual + bias, x, weight.t())
-    return out.relu_() if relu else out
+from pepnet.model import sync_batchnorm, train_ops
 
 
 @dataclass
@@ -110,8 +91,7 @@ def _backward(
     """The gradients of x, W, b, gamma and beta from dz [M, O], the gradient at the BatchNorm's output."""
     dtype = x.dtype
     s_own = dz.sum(0).double()
-    # dz^T x [O, I]; MKL is quick when the output's rows are the shorter side
-    g = (dz.t() @ x if f.w.shape[0] <= f.w.shape[1] else (x.t() @ dz).t()).double()
+    g = train_ops.weight_gradient(dz, x).double()  # dz^T x [O, I]
     t_own = ((g * f.w).sum(1) + f.centre * s_own) * f.invstd  # sum(dz xhat)
     s, t = s_own, t_own
     if f.sync:
@@ -120,7 +100,7 @@ def _backward(
     c = f.scale * s / f.count + e * f.centre
     grad_x = None
     if input_grad:
-        grad_x = _product(dz, f.folded.t().contiguous(), -(c @ f.w).to(dtype))  # dz (a W) - c W
+        grad_x = train_ops.product(dz, f.folded.t().contiguous(), -(c @ f.w).to(dtype))  # dz (a W) - c W
         grad_x.addmm_(x, ((f.w.t() * e) @ f.w).to(dtype), alpha=-1)  # - x W^T diag(e) W
     grad_w = f.scale[:, None] * g - torch.outer(c, f.sx) - e[:, None] * (f.w @ f.sxx)
     grad_b = f.scale * s_own - f.rows * c - e * (f.w @ f.sx)
@@ -136,7 +116,7 @@ class _LinearBN(torch.autograd.Function):
         weight: torch.Tensor, bias: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
     ):  # fmt: skip
         f = _fold(x, weight, bias, gamma, beta, eps, sync)
-        out = _product(x, f.folded, f.shift, relu, residual)  # [M, O]
+        out = train_ops.product(x, f.folded, f.shift, relu, residual)  # [M, O]
         ctx.save_for_backward(x, out if relu else None)
         ctx.fold, ctx.residual = f, residual is not None
         ctx.mark_non_differentiable(f.mean, f.var)

@@ -8,7 +8,8 @@ cores with AVX2 (bench/bench_train.py, docs/RESULTS.md, training speed):
 - `linear`: the per-neighbour layers are narrow (8 to 256 channels) and long
   (up to 400 k rows); oneDNN's product is up to 2x MKL's there, for the
   forward and the input gradient; the weight gradient takes whichever of
-  g^T x and (x^T g)^T runs the faster way for its shape.
+  g^T x and (x^T g)^T runs the faster way for its shape. The two products
+  (`product`, `weight_gradient`) serve model/folded_bn.py's layers too.
 - `per_sample_std`: one sum and one dot product per sample (6x faster than
   `torch.std`'s Welford pass on CPU). The offsets it reads are centred on
   their centroids, so the sum of squares does not cancel.
@@ -48,25 +49,44 @@ def enabled() -> bool:
     return _enabled
 
 
-def _onednn_product(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """x [M, I] @ weight [O, I]^T + bias: oneDNN's product."""
-    return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
+def product(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor | None,
+    relu: bool = False,
+    residual: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """relu?(x [M, I] @ weight [O, I]^T + bias? + residual?): oneDNN's product, the ReLU or the add as
+    its post-op, for fp32 on CPU; torch's otherwise."""
+    if _onednn and x.device.type == "cpu" and x.dtype == torch.float32:
+        if residual is None:
+            return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu" if relu else "none", [], "")
+        out = torch.ops.mkldnn._linear_pointwise.binary(x, residual, weight, bias, "add")
+    else:
+        out = F.linear(x, weight, bias)
+        if residual is not None:
+            out += residual
+    return out.relu_() if relu else out
+
+
+def weight_gradient(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """grad [M, O]^T @ x [M, I] -> [O, I]: MKL is quick when the output's rows are the shorter side,
+    so transpose to get that."""
+    return grad.t() @ x if grad.shape[1] <= x.shape[1] else (x.t() @ grad).t()
 
 
 class _Linear(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(x, weight)
-        return _onednn_product(x, weight, bias)
+        return product(x, weight, bias)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
         x, weight = ctx.saved_tensors
         grad = grad.contiguous()
-        grad_x = _onednn_product(grad, weight.t().contiguous(), None) if ctx.needs_input_grad[0] else None
-        # [O, M] x [M, I]: MKL is quick when the output's rows are the shorter side, so transpose to get that
-        grad_w = grad.t() @ x if weight.shape[0] <= weight.shape[1] else (x.t() @ grad).t()
-        return grad_x, grad_w, grad.sum(0)
+        grad_x = product(grad, weight.t().contiguous(), None) if ctx.needs_input_grad[0] else None
+        return grad_x, weight_gradient(grad, x), grad.sum(0)
 
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
