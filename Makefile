@@ -14,6 +14,7 @@ $(BIN)/python:
 # Reinstall when the package definition changes.
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e ".[train,serve,dev,conformance]"
+	$(BIN)/python -c "from pepnet.model import kernels; kernels.available()"  # build them now, once
 	touch $(STAMP)
 install: $(STAMP)
 

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pepnet.model import folded_bn, train_ops
+from pepnet.model import folded_bn, kernels, train_ops
 from pepnet.model.config import PEPNetConfig
 from pepnet.model.sampling import Samples, gather_points, sample_stages, weigh_time
 
@@ -59,12 +59,14 @@ class ResidualBlock(nn.Module):
         self.reduce = LinearBN(d, hidden)
         self.expand = LinearBN(hidden, d)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, relu: bool = True) -> torch.Tensor:
+        """relu: False leaves the final ReLU to the caller (a pooling that applies it as it reads)."""
         if self.training and train_ops.enabled():  # the residual add in the expand layer's product
-            return self.expand(self.reduce(x, relu=True), relu=True, residual=x)
+            return self.expand(self.reduce(x, relu=True), relu=relu, residual=x)
         # Plain calls: the export swaps both layers for Linears with BatchNorm folded in
         # (export/rewrites.py). In place where autograd allows it: the step's largest tensors.
-        return (x + self.expand(F.relu(self.reduce(x), inplace=True))).relu_()
+        out = x + self.expand(F.relu(self.reduce(x), inplace=True))
+        return out.relu_() if relu else out
 
 
 class GeometricAffine(nn.Module):
@@ -75,7 +77,13 @@ class GeometricAffine(nn.Module):
         self.alpha = nn.Parameter(torch.ones(channels))
         self.beta = nn.Parameter(torch.zeros(channels))
 
-    def forward(self, grouped: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, feats: torch.Tensor, centre_idx: torch.Tensor, neighbours: torch.Tensor
+    ) -> torch.Tensor:
+        # feats [B, N, C]; centre_idx [B, S] and neighbours [B, S, K] index its points
+        if self.training and train_ops.enabled() and kernels.takes(feats):
+            return kernels.group_affine(feats, centre_idx, neighbours, self.alpha, self.beta)
+        grouped, centre = gather_points(feats, neighbours), gather_points(feats, centre_idx)
         b, _, k, _ = grouped.shape  # grouped [B, S, K, C], centre [B, S, C]
         offsets = grouped - centre.unsqueeze(2)
         if self.training and train_ops.enabled():
@@ -93,8 +101,12 @@ class AttentionPool(nn.Module):
         super().__init__()
         self.score = nn.Linear(d, 1)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x [..., L, D] pooled over L (the second-to-last axis) -> [..., D] and the weights [..., L]."""
+    def forward(self, x: torch.Tensor, relu: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """relu?(x) [..., L, D] pooled over L (the second-to-last axis) -> [..., D], the weights [..., L]."""
+        if self.training and train_ops.enabled() and kernels.takes(x):
+            return kernels.attention_pool(x, self.score, relu)
+        if relu:
+            x = F.relu(x)
         weights = torch.softmax(self.score(x), dim=-2)  # [..., L, 1]
         if self.training and train_ops.enabled():
             return train_ops.attention_pool(weights, x), weights.squeeze(-1)
@@ -105,9 +117,9 @@ class AttentionPool(nn.Module):
 class MaxPool(nn.Module):
     """Max over one axis (PointNet's pooling): the ablation of AttentionPool, same interface."""
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, relu: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         pooled, where = x.max(dim=-2)  # [..., D]
-        return pooled, where
+        return (pooled.relu_() if relu else pooled), where  # max(relu(x)) = relu(max(x))
 
 
 class Stage(nn.Module):
@@ -150,15 +162,17 @@ class Stage(nn.Module):
     ) -> torch.Tensor:
         # feats [B, N, C] and xyz [B, N, 3] (for self.xyz) of the N points; centre_idx [B, S] and
         # neighbours [B, S, K] index them, ascending
-        x = self.affine(gather_points(feats, neighbours), gather_points(feats, centre_idx))  # [B, S, K, 2C]
+        x = self.affine(feats, centre_idx, neighbours)  # [B, S, K, 2C]
         if self.xyz:
             assert xyz is not None
             offsets = gather_points(xyz, neighbours) - gather_points(xyz, centre_idx).unsqueeze(2)
             x = torch.cat([x, offsets], dim=-1)  # [B, S, K, 2C + 3]
         if self.transfer is not None:
             x = self.transfer(x, relu=True)  # [B, S, K, D]
-        x = self.local(x)
-        x, _ = self.pool(x)  # [B, S, D]
+        # the last local block's ReLU is the pooling's to apply, as it reads (model/kernels.py)
+        for i, block in enumerate(self.local, start=1):
+            x = block(x, relu=i < len(self.local))
+        x, _ = self.pool(x, relu=len(self.local) > 0)  # [B, S, D]
         return self.glob(x)
 
 

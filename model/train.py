@@ -52,7 +52,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSamp
 from tqdm import tqdm
 
 from pepnet.files import write_bytes_atomic
-from pepnet.model import memory, networks, sync_batchnorm
+from pepnet.model import kernels, memory, networks, sync_batchnorm
 from pepnet.model.checkpoint import LabelStats, load_checkpoint, save_checkpoint
 from pepnet.model.data.dataset import WindowDataset
 from pepnet.model.data.samples import batch_samples
@@ -336,6 +336,8 @@ def free_port() -> int:
 def _train_here(cfg: TrainConfig, threads: int | None) -> nn.Module:
     """This process's part of the training: all of it, or one rank's under DDP."""
     memory.keep_freed_memory()  # a step's tensors reuse the last step's pages (model/memory.py)
+    if not _on_cuda(cfg.device):
+        kernels.available()  # built (or found built) before the first step, not inside it
     procs = start_processes(cfg.device)
     try:
         if threads:

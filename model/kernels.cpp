@@ -1,0 +1,328 @@
+// The training step's two per-group operations as CPU loops that read each group once: a stage's
+// grouping (gather, geometric affine, concatenation) and attention pooling over a group's
+// neighbours. model/kernels.py builds this file at first use, wraps it in autograd functions and
+// says why; tests/test_kernels.py holds both, and their gradients, to the plain forms in float64.
+//
+// A group (K neighbours of one centroid, C <= 512 channels) fits in the first-level cache, so each
+// loop keeps its rows there: where torch writes and reads back a tensor of the whole batch per step
+// (offsets, the normalised offsets, the concatenation; the scores, the weighted rows, two gradients
+// and their sum), these write only their outputs. Sums over many rows accumulate in double.
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <vector>
+
+namespace {
+
+using at::Tensor;
+
+void check(const Tensor& t, const char* name, int64_t dim) {
+  TORCH_CHECK(t.device().is_cpu() && t.is_contiguous() && t.dim() == dim, name,
+              ": must be a contiguous CPU tensor of ", dim, " dimensions, got ", t.sizes());
+}
+
+// Partial sums over [0, n) in a fixed number of chunks, so that the result does not depend on the
+// number of threads: fn(begin, end, partial) adds its rows' sums to partial[0, width).
+template <typename F>
+std::vector<double> chunked_sum(int64_t n, int64_t width, F fn) {
+  const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(n, 64));
+  std::vector<double> partial(chunks * width, 0.0), total(width, 0.0);
+  at::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
+    for (int64_t c = c0; c < c1; ++c) fn(c * n / chunks, (c + 1) * n / chunks, &partial[c * width]);
+  });
+  for (int64_t c = 0; c < chunks; ++c)
+    for (int64_t j = 0; j < width; ++j) total[j] += partial[c * width + j];
+  return total;
+}
+
+// ---- grouping: x[b, s, k] = (alpha * (f[n_k] - f[c_s]) / (std_b + eps) + beta, f[c_s]) ----------
+
+template <typename T>
+struct Groups {
+  const T* f;          // [B, N, C] features of the previous stage's points
+  const int64_t* nbr;  // [B, S, K] neighbour indices into N
+  const int64_t* ctr;  // [B, S] centroid indices into N
+  int64_t B, N, C, S, K;
+  const T* row(int64_t b, int64_t i) const { return f + (b * N + i) * C; }
+  const T* neighbour(int64_t b, int64_t s, int64_t k) const { return row(b, nbr[(b * S + s) * K + k]); }
+  const T* centre(int64_t b, int64_t s) const { return row(b, ctr[b * S + s]); }
+};
+
+template <typename T>
+Groups<T> groups(const Tensor& feats, const Tensor& nbr, const Tensor& ctr) {
+  check(feats, "feats", 3);
+  check(nbr, "neighbours", 3);
+  check(ctr, "centres", 2);
+  TORCH_CHECK(nbr.scalar_type() == at::kLong && ctr.scalar_type() == at::kLong,
+              "neighbours, centres: must be int64");
+  TORCH_CHECK(nbr.size(0) == feats.size(0) && ctr.size(0) == feats.size(0) && ctr.size(1) == nbr.size(1),
+              "neighbours [B, S, K] and centres [B, S] must match feats [B, N, C]");
+  return {feats.data_ptr<T>(), nbr.data_ptr<int64_t>(), ctr.data_ptr<int64_t>(), feats.size(0),
+          feats.size(1), feats.size(2), nbr.size(1), nbr.size(2)};
+}
+
+// -> x [B, S, K, 2C], stats [B, 2]: each sample's mean and unbiased std of its offsets
+std::vector<Tensor> group_affine_forward(const Tensor& feats, const Tensor& nbr, const Tensor& ctr,
+                                         const Tensor& alpha, const Tensor& beta, double eps) {
+  Tensor x = at::empty({feats.size(0), nbr.size(1), nbr.size(2), 2 * feats.size(2)}, feats.options());
+  Tensor stats = at::empty({feats.size(0), 2}, feats.options());
+  AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "group_affine_forward", [&] {
+    const auto g = groups<scalar_t>(feats, nbr, ctr);
+    const int64_t B = g.B, S = g.S, K = g.K, C = g.C;
+    const scalar_t* a = alpha.data_ptr<scalar_t>();
+    const scalar_t* be = beta.data_ptr<scalar_t>();
+    scalar_t* out = x.data_ptr<scalar_t>();
+    scalar_t* st = stats.data_ptr<scalar_t>();
+    const double n = double(S * K * C);
+    std::vector<double> scale(B);
+    at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+      for (int64_t b = b0; b < b1; ++b) {
+        double sum = 0, squares = 0;  // the offsets' sum and sum of squares
+        for (int64_t s = 0; s < S; ++s) {
+          const scalar_t* c = g.centre(b, s);
+          for (int64_t k = 0; k < K; ++k) {
+            const scalar_t* p = g.neighbour(b, s, k);
+_Pragma("omp simd reduction(+ : sum, squares)")
+            for (int64_t j = 0; j < C; ++j) {
+              const double o = double(p[j] - c[j]);
+              sum += o;
+              squares += o * o;
+            }
+          }
+        }
+        const double std = std::sqrt(std::max(0.0, (squares - sum * sum / n) / (n - 1)));
+        st[2 * b] = scalar_t(sum / n);
+        st[2 * b + 1] = scalar_t(std);
+        scale[b] = 1.0 / (std + eps);
+      }
+    });
+    at::parallel_for(0, B * S, 16, [&](int64_t i0, int64_t i1) {
+      std::vector<scalar_t> w(C);
+      for (int64_t i = i0; i < i1; ++i) {
+        const int64_t b = i / S, s = i % S;
+        for (int64_t j = 0; j < C; ++j) w[j] = scalar_t(a[j] * scale[b]);  // alpha / (std + eps)
+        const scalar_t* c = g.centre(b, s);
+        for (int64_t k = 0; k < K; ++k) {
+          const scalar_t* p = g.neighbour(b, s, k);
+          scalar_t* o = out + ((i * K) + k) * 2 * C;
+          for (int64_t j = 0; j < C; ++j) o[j] = (p[j] - c[j]) * w[j] + be[j];
+          for (int64_t j = 0; j < C; ++j) o[C + j] = c[j];
+        }
+      }
+    });
+  });
+  return {x, stats};
+}
+
+// dx [B, S, K, 2C] -> dfeats [B, N, C], dalpha [C], dbeta [C]
+std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats, const Tensor& nbr,
+                                          const Tensor& ctr, const Tensor& alpha, const Tensor& stats,
+                                          double eps) {
+  check(dx, "grad", 4);
+  Tensor dfeats = at::zeros_like(feats);
+  Tensor dalpha = at::empty_like(alpha), dbeta = at::empty_like(alpha);
+  AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "group_affine_backward", [&] {
+    const auto g = groups<scalar_t>(feats, nbr, ctr);
+    const int64_t B = g.B, S = g.S, K = g.K, C = g.C;
+    const scalar_t* a = alpha.data_ptr<scalar_t>();
+    const scalar_t* st = stats.data_ptr<scalar_t>();
+    const scalar_t* d = dx.data_ptr<scalar_t>();
+    scalar_t* df = dfeats.data_ptr<scalar_t>();
+    const double n = double(S * K * C);
+    // per sample and channel: r = sum(dx_norm * offset), q = sum(dx_norm), where dx_norm is the
+    // gradient at the normalised offsets (dx's first C channels)
+    std::vector<double> r(B * C, 0.0), q(B * C, 0.0), coef(B);
+    at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+      for (int64_t b = b0; b < b1; ++b) {
+        double* rb = &r[b * C];
+        double* qb = &q[b * C];
+        for (int64_t s = 0; s < S; ++s) {
+          const scalar_t* c = g.centre(b, s);
+          for (int64_t k = 0; k < K; ++k) {
+            const scalar_t* p = g.neighbour(b, s, k);
+            const scalar_t* dk = d + (((b * S + s) * K) + k) * 2 * C;
+            for (int64_t j = 0; j < C; ++j) {
+              rb[j] += double(dk[j]) * double(p[j] - c[j]);
+              qb[j] += double(dk[j]);
+            }
+          }
+        }
+        // d std = -sum(alpha r) / (std + eps)^2; std's gradient at an offset o is (o - mean) / ((n - 1) std)
+        const double std = double(st[2 * b + 1]), scale = 1.0 / (std + eps);
+        double dstd = 0;
+        for (int64_t j = 0; j < C; ++j) dstd -= double(a[j]) * rb[j] * scale * scale;
+        coef[b] = std > 0 ? dstd / ((n - 1) * std) : 0.0;
+      }
+    });
+    at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+      std::vector<scalar_t> w(C), dc(C);
+      for (int64_t b = b0; b < b1; ++b) {
+        const double scale = 1.0 / (double(st[2 * b + 1]) + eps);
+        for (int64_t j = 0; j < C; ++j) w[j] = scalar_t(a[j] * scale);
+        const scalar_t mean = st[2 * b], k1 = scalar_t(coef[b]);
+        scalar_t* dfb = df + b * g.N * C;
+        for (int64_t s = 0; s < S; ++s) {
+          const scalar_t* c = g.centre(b, s);
+          for (int64_t j = 0; j < C; ++j) dc[j] = 0;
+          for (int64_t k = 0; k < K; ++k) {
+            const int64_t i = g.nbr[(b * S + s) * K + k];
+            const scalar_t* p = g.row(b, i);
+            const scalar_t* dk = d + (((b * S + s) * K) + k) * 2 * C;
+            scalar_t* dp = dfb + i * C;
+            for (int64_t j = 0; j < C; ++j) {
+              const scalar_t doff = dk[j] * w[j] + k1 * (p[j] - c[j] - mean);
+              dp[j] += doff;
+              dc[j] += dk[C + j] - doff;
+            }
+          }
+          scalar_t* dcs = dfb + g.ctr[b * S + s] * C;
+          for (int64_t j = 0; j < C; ++j) dcs[j] += dc[j];
+        }
+      }
+    });
+    scalar_t* da = dalpha.data_ptr<scalar_t>();
+    scalar_t* db = dbeta.data_ptr<scalar_t>();
+    for (int64_t j = 0; j < C; ++j) {
+      double sa = 0, sb = 0;
+      for (int64_t b = 0; b < B; ++b) {
+        sa += r[b * C + j] / (double(st[2 * b + 1]) + eps);
+        sb += q[b * C + j];
+      }
+      da[j] = scalar_t(sa);
+      db[j] = scalar_t(sb);
+    }
+  });
+  return {dfeats, dalpha, dbeta};
+}
+
+// ---- attention pooling: weights = softmax_L(v w + b), pooled = sum_L weights v -------------------
+// with v = x, or v = relu(x) where `relu`: then the block before the pooling need not write its
+// activated output, nor its backward pass over it for the ReLU's mask
+
+template <bool RELU, typename T>
+inline T value(T v) {
+  return RELU ? std::max(v, T(0)) : v;
+}
+
+// f.template operator()<RELU>() with the flag as a constant, so that each loop vectorises
+template <typename F>
+void with_relu(bool relu, F f) {
+  if (relu) f(std::true_type{});
+  else f(std::false_type{});
+}
+
+// x [G, L, D] -> pooled [G, D], weights [G, L]
+std::vector<Tensor> attention_pool_forward(const Tensor& x, const Tensor& w, const Tensor& bias, bool relu) {
+  check(x, "x", 3);
+  const int64_t G = x.size(0), L = x.size(1), D = x.size(2);
+  Tensor pooled = at::empty({G, D}, x.options()), weights = at::empty({G, L}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "attention_pool_forward", [&] {
+    const scalar_t* xs = x.data_ptr<scalar_t>();
+    const scalar_t* ws = w.data_ptr<scalar_t>();
+    const scalar_t b = bias.data_ptr<scalar_t>()[0];
+    scalar_t* ps = pooled.data_ptr<scalar_t>();
+    scalar_t* as = weights.data_ptr<scalar_t>();
+    with_relu(relu, [&](auto flag) {
+    constexpr bool RELU = decltype(flag)::value;
+    at::parallel_for(0, G, 64, [&](int64_t g0, int64_t g1) {
+      for (int64_t g = g0; g < g1; ++g) {
+        const scalar_t* xg = xs + g * L * D;
+        scalar_t* ag = as + g * L;
+        scalar_t top = -INFINITY;
+        for (int64_t l = 0; l < L; ++l) {
+          scalar_t score = b;
+          _Pragma("omp simd reduction(+ : score)")
+          for (int64_t j = 0; j < D; ++j) score += value<RELU>(xg[l * D + j]) * ws[j];
+          ag[l] = score;
+          top = std::max(top, score);
+        }
+        scalar_t total = 0;
+        for (int64_t l = 0; l < L; ++l) total += (ag[l] = std::exp(ag[l] - top));
+        scalar_t* pg = ps + g * D;
+        for (int64_t j = 0; j < D; ++j) pg[j] = 0;
+        for (int64_t l = 0; l < L; ++l) {
+          const scalar_t al = (ag[l] /= total);
+          for (int64_t j = 0; j < D; ++j) pg[j] += al * value<RELU>(xg[l * D + j]);
+        }
+      }
+    });
+    });
+  });
+  return {pooled, weights};
+}
+
+// -> dx [G, L, D], dw [D], db [1], from the gradients at pooled [G, D] and at weights [G, L]
+std::vector<Tensor> attention_pool_backward(const Tensor& dpooled, const Tensor& dweights, const Tensor& x,
+                                            const Tensor& w, const Tensor& weights, const Tensor& pooled,
+                                            bool relu) {
+  check(x, "x", 3);
+  check(dpooled, "grad", 2);
+  check(dweights, "grad of the weights", 2);
+  const int64_t G = x.size(0), L = x.size(1), D = x.size(2);
+  Tensor dx = at::empty_like(x), dw = at::empty_like(w), db = at::empty({1}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "attention_pool_backward", [&] {
+    const scalar_t* xs = x.data_ptr<scalar_t>();
+    const scalar_t* ws = w.data_ptr<scalar_t>();
+    const scalar_t* as = weights.data_ptr<scalar_t>();
+    const scalar_t* ps = pooled.data_ptr<scalar_t>();
+    const scalar_t* dps = dpooled.data_ptr<scalar_t>();
+    const scalar_t* das = dweights.data_ptr<scalar_t>();
+    scalar_t* dxs = dx.data_ptr<scalar_t>();
+    // the score's gradient q = a (v . dp - pooled . dp + da - sum(a da)) gives dw = sum(q v), db = sum(q)
+    std::vector<double> sums;
+    with_relu(relu, [&](auto flag) {
+    constexpr bool RELU = decltype(flag)::value;
+    sums = chunked_sum(G, D + 1, [&](int64_t g0, int64_t g1, double* acc) {
+      std::vector<scalar_t> q(L), grad(D);
+      for (int64_t g = g0; g < g1; ++g) {
+        const scalar_t* xg = xs + g * L * D;
+        const scalar_t* ag = as + g * L;
+        const scalar_t* dpg = dps + g * D;
+        const scalar_t* dag = das + g * L;
+        scalar_t base = 0;
+        _Pragma("omp simd reduction(+ : base)")
+        for (int64_t j = 0; j < D; ++j) base += ps[g * D + j] * dpg[j];
+        for (int64_t l = 0; l < L; ++l) base += ag[l] * dag[l];
+        for (int64_t l = 0; l < L; ++l) {
+          scalar_t r = dag[l];
+          _Pragma("omp simd reduction(+ : r)")
+          for (int64_t j = 0; j < D; ++j) r += value<RELU>(xg[l * D + j]) * dpg[j];
+          q[l] = ag[l] * (r - base);
+          acc[D] += double(q[l]);
+        }
+        for (int64_t l = 0; l < L; ++l) {
+          const scalar_t al = ag[l], ql = q[l];
+          const scalar_t* xl = xg + l * D;
+          scalar_t* dxl = dxs + (g * L + l) * D;
+          // the mask in a loop of its own: fused with the products, gcc 12's loop ran 9x slower
+          for (int64_t j = 0; j < D; ++j) grad[j] = al * dpg[j] + ql * ws[j];
+          for (int64_t j = 0; j < D; ++j) dxl[j] = !RELU || xl[j] > scalar_t(0) ? grad[j] : scalar_t(0);
+          for (int64_t j = 0; j < D; ++j) acc[j] += double(ql * value<RELU>(xl[j]));
+        }
+      }
+    });
+    });
+    scalar_t* dws = dw.data_ptr<scalar_t>();
+    for (int64_t j = 0; j < D; ++j) dws[j] = scalar_t(sums[j]);
+    db.data_ptr<scalar_t>()[0] = scalar_t(sums[D]);
+  });
+  return {dx, dw, db};
+}
+
+}  // namespace
+
+TORCH_LIBRARY(pepnet, m) {
+  m.def("group_affine_forward(Tensor feats, Tensor neighbours, Tensor centres, Tensor alpha, Tensor beta, float eps) -> Tensor[]");
+  m.def("group_affine_backward(Tensor grad, Tensor feats, Tensor neighbours, Tensor centres, Tensor alpha, Tensor stats, float eps) -> Tensor[]");
+  m.def("attention_pool_forward(Tensor x, Tensor weight, Tensor bias, bool relu) -> Tensor[]");
+  m.def("attention_pool_backward(Tensor grad, Tensor grad_weights, Tensor x, Tensor weight, Tensor weights, Tensor pooled, bool relu) -> Tensor[]");
+}
+
+TORCH_LIBRARY_IMPL(pepnet, CPU, m) {
+  m.impl("group_affine_forward", group_affine_forward);
+  m.impl("group_affine_backward", group_affine_backward);
+  m.impl("attention_pool_forward", attention_pool_forward);
+  m.impl("attention_pool_backward", attention_pool_backward);
+}
