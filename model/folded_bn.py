@@ -59,7 +59,7 @@ class _Fold:
     sync: bool
 
 
-def _fold(
+def fold(
     x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
     eps: float, sync: bool,
 ) -> _Fold:  # fmt: skip
@@ -85,7 +85,7 @@ def _fold(
     )  # fmt: skip
 
 
-def _backward(
+def gradients(
     f: _Fold, dz: torch.Tensor, x: torch.Tensor, input_grad: bool
 ) -> tuple[torch.Tensor | None, ...]:
     """The gradients of x, W, b, gamma and beta from dz [M, O], the gradient at the BatchNorm's output."""
@@ -115,7 +115,7 @@ class _LinearBN(torch.autograd.Function):
         ctx: Any, x: torch.Tensor, residual: torch.Tensor | None, relu: bool, eps: float, sync: bool,
         weight: torch.Tensor, bias: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
     ):  # fmt: skip
-        f = _fold(x, weight, bias, gamma, beta, eps, sync)
+        f = fold(x, weight, bias, gamma, beta, eps, sync)
         out = train_ops.product(x, f.folded, f.shift, relu, residual)  # [M, O]
         ctx.save_for_backward(x, out if relu else None)
         ctx.fold, ctx.residual = f, residual is not None
@@ -126,7 +126,7 @@ class _LinearBN(torch.autograd.Function):
     def backward(ctx: Any, grad: torch.Tensor, *_: Any):  # type: ignore[override]
         x, out = ctx.saved_tensors
         dz = grad.contiguous() if out is None else torch.ops.aten.threshold_backward(grad, out, 0)
-        grad_x, *grads = _backward(ctx.fold, dz, x, ctx.needs_input_grad[0])
+        grad_x, *grads = gradients(ctx.fold, dz, x, ctx.needs_input_grad[0])
         return grad_x, dz if ctx.residual else None, None, None, None, *grads
 
 

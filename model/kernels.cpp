@@ -11,6 +11,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
@@ -78,18 +79,24 @@ std::vector<Tensor> group_affine_forward(const Tensor& feats, const Tensor& nbr,
     const double n = double(S * K * C);
     std::vector<double> scale(B);
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+      std::vector<scalar_t> gs(C), gq(C);  // a group's sums per channel, in its own precision
       for (int64_t b = b0; b < b1; ++b) {
         double sum = 0, squares = 0;  // the offsets' sum and sum of squares
         for (int64_t s = 0; s < S; ++s) {
           const scalar_t* c = g.centre(b, s);
+          std::fill(gs.begin(), gs.end(), scalar_t(0));
+          std::fill(gq.begin(), gq.end(), scalar_t(0));
           for (int64_t k = 0; k < K; ++k) {
             const scalar_t* p = g.neighbour(b, s, k);
-_Pragma("omp simd reduction(+ : sum, squares)")
             for (int64_t j = 0; j < C; ++j) {
-              const double o = double(p[j] - c[j]);
-              sum += o;
-              squares += o * o;
+              const scalar_t o = p[j] - c[j];
+              gs[j] += o;
+              gq[j] += o * o;
             }
+          }
+          for (int64_t j = 0; j < C; ++j) {
+            sum += double(gs[j]);
+            squares += double(gq[j]);
           }
         }
         const double std = std::sqrt(std::max(0.0, (squares - sum * sum / n) / (n - 1)));
@@ -135,18 +142,25 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
     // gradient at the normalised offsets (dx's first C channels)
     std::vector<double> r(B * C, 0.0), q(B * C, 0.0), coef(B);
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
+      std::vector<scalar_t> gr(C), gq(C);  // a group's sums per channel, in its own precision
       for (int64_t b = b0; b < b1; ++b) {
         double* rb = &r[b * C];
         double* qb = &q[b * C];
         for (int64_t s = 0; s < S; ++s) {
           const scalar_t* c = g.centre(b, s);
+          std::fill(gr.begin(), gr.end(), scalar_t(0));
+          std::fill(gq.begin(), gq.end(), scalar_t(0));
           for (int64_t k = 0; k < K; ++k) {
             const scalar_t* p = g.neighbour(b, s, k);
             const scalar_t* dk = d + (((b * S + s) * K) + k) * 2 * C;
             for (int64_t j = 0; j < C; ++j) {
-              rb[j] += double(dk[j]) * double(p[j] - c[j]);
-              qb[j] += double(dk[j]);
+              gr[j] += dk[j] * (p[j] - c[j]);
+              gq[j] += dk[j];
             }
+          }
+          for (int64_t j = 0; j < C; ++j) {
+            rb[j] += double(gr[j]);
+            qb[j] += double(gq[j]);
           }
         }
         // d std = -sum(alpha r) / (std + eps)^2; std's gradient at an offset o is (o - mean) / ((n - 1) std)
@@ -195,6 +209,110 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
     }
   });
   return {dfeats, dalpha, dbeta};
+}
+
+// ---- BatchNorm + ReLU after a Linear: h = relu(scale y + shift), y [M, H] ----------------------
+// (model/residual_block.py: the statistics, their exchange between processes and the algebra)
+
+// y [M, H] -> [2, H] float64: each channel's sum and sum of squares
+Tensor bn_moments(const Tensor& y) {
+  check(y, "y", 2);
+  const int64_t M = y.size(0), H = y.size(1);
+  Tensor out = at::empty({2, H}, y.options().dtype(at::kDouble));
+  AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_moments", [&] {
+    const scalar_t* ys = y.data_ptr<scalar_t>();
+    const auto sums = chunked_sum(M, 2 * H, [&](int64_t i0, int64_t i1, double* acc) {
+      for (int64_t i = i0; i < i1; ++i) {
+        const scalar_t* yi = ys + i * H;
+        for (int64_t j = 0; j < H; ++j) {
+          const double v = double(yi[j]);
+          acc[j] += v;
+          acc[H + j] += v * v;
+        }
+      }
+    });
+    std::copy(sums.begin(), sums.end(), out.data_ptr<double>());
+  });
+  return out;
+}
+
+// -> relu(scale y + shift) [M, H]
+Tensor bn_relu(const Tensor& y, const Tensor& scale, const Tensor& shift) {
+  check(y, "y", 2);
+  const int64_t M = y.size(0), H = y.size(1);
+  Tensor h = at::empty_like(y);
+  AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_relu", [&] {
+    const scalar_t* ys = y.data_ptr<scalar_t>();
+    const scalar_t* a = scale.data_ptr<scalar_t>();
+    const scalar_t* c = shift.data_ptr<scalar_t>();
+    scalar_t* hs = h.data_ptr<scalar_t>();
+    at::parallel_for(0, M, 2048, [&](int64_t i0, int64_t i1) {
+      for (int64_t i = i0; i < i1; ++i)
+        for (int64_t j = 0; j < H; ++j) hs[i * H + j] = std::max(ys[i * H + j] * a[j] + c[j], scalar_t(0));
+    });
+  });
+  return h;
+}
+
+// dh [M, H] the gradient at h -> [2, H] float64: sum(dz) and sum(dz (y - mean)), with dz = dh where
+// h > 0 (the pre-activation, recomputed from y) and 0 elsewhere
+Tensor bn_relu_grad_moments(const Tensor& dh, const Tensor& y, const Tensor& scale, const Tensor& shift,
+                            const Tensor& mean) {
+  check(dh, "grad", 2);
+  check(y, "y", 2);
+  const int64_t M = y.size(0), H = y.size(1);
+  Tensor out = at::empty({2, H}, y.options().dtype(at::kDouble));
+  AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_relu_grad_moments", [&] {
+    const scalar_t* ys = y.data_ptr<scalar_t>();
+    const scalar_t* ds = dh.data_ptr<scalar_t>();
+    const scalar_t* a = scale.data_ptr<scalar_t>();
+    const scalar_t* c = shift.data_ptr<scalar_t>();
+    const scalar_t* mu = mean.data_ptr<scalar_t>();
+    const auto sums = chunked_sum(M, 2 * H, [&](int64_t i0, int64_t i1, double* acc) {
+      std::vector<scalar_t> dz(H);
+      for (int64_t i = i0; i < i1; ++i) {
+        const scalar_t* yi = ys + i * H;
+        const scalar_t* di = ds + i * H;
+        for (int64_t j = 0; j < H; ++j) dz[j] = yi[j] * a[j] + c[j] > scalar_t(0) ? di[j] : scalar_t(0);
+        for (int64_t j = 0; j < H; ++j) {
+          acc[j] += double(dz[j]);
+          acc[H + j] += double(dz[j] * (yi[j] - mu[j]));
+        }
+      }
+    });
+    std::copy(sums.begin(), sums.end(), out.data_ptr<double>());
+  });
+  return out;
+}
+
+// -> dy = scale dz + k (y - mean) + b [M, H]: BatchNorm's input gradient with the whole batch's sums
+// folded into k and b per channel
+Tensor bn_relu_backward(const Tensor& dh, const Tensor& y, const Tensor& scale, const Tensor& shift,
+                        const Tensor& mean, const Tensor& k, const Tensor& b) {
+  check(dh, "grad", 2);
+  check(y, "y", 2);
+  const int64_t M = y.size(0), H = y.size(1);
+  Tensor dy = at::empty_like(y);
+  AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_relu_backward", [&] {
+    const scalar_t* ys = y.data_ptr<scalar_t>();
+    const scalar_t* ds = dh.data_ptr<scalar_t>();
+    const scalar_t* a = scale.data_ptr<scalar_t>();
+    const scalar_t* c = shift.data_ptr<scalar_t>();
+    const scalar_t* mu = mean.data_ptr<scalar_t>();
+    const scalar_t* ks = k.data_ptr<scalar_t>();
+    const scalar_t* bs = b.data_ptr<scalar_t>();
+    scalar_t* out = dy.data_ptr<scalar_t>();
+    at::parallel_for(0, M, 2048, [&](int64_t i0, int64_t i1) {
+      std::vector<scalar_t> dz(H);
+      for (int64_t i = i0; i < i1; ++i) {
+        const scalar_t* yi = ys + i * H;
+        const scalar_t* di = ds + i * H;
+        for (int64_t j = 0; j < H; ++j) dz[j] = yi[j] * a[j] + c[j] > scalar_t(0) ? di[j] : scalar_t(0);
+        for (int64_t j = 0; j < H; ++j) out[i * H + j] = a[j] * dz[j] + ks[j] * (yi[j] - mu[j]) + bs[j];
+      }
+    });
+  });
+  return dy;
 }
 
 // ---- attention pooling: weights = softmax_L(v w + b), pooled = sum_L weights v -------------------
@@ -316,6 +434,10 @@ std::vector<Tensor> attention_pool_backward(const Tensor& dpooled, const Tensor&
 TORCH_LIBRARY(pepnet, m) {
   m.def("group_affine_forward(Tensor feats, Tensor neighbours, Tensor centres, Tensor alpha, Tensor beta, float eps) -> Tensor[]");
   m.def("group_affine_backward(Tensor grad, Tensor feats, Tensor neighbours, Tensor centres, Tensor alpha, Tensor stats, float eps) -> Tensor[]");
+  m.def("bn_moments(Tensor y) -> Tensor");
+  m.def("bn_relu(Tensor y, Tensor scale, Tensor shift) -> Tensor");
+  m.def("bn_relu_grad_moments(Tensor grad, Tensor y, Tensor scale, Tensor shift, Tensor mean) -> Tensor");
+  m.def("bn_relu_backward(Tensor grad, Tensor y, Tensor scale, Tensor shift, Tensor mean, Tensor k, Tensor b) -> Tensor");
   m.def("attention_pool_forward(Tensor x, Tensor weight, Tensor bias, bool relu) -> Tensor[]");
   m.def("attention_pool_backward(Tensor grad, Tensor grad_weights, Tensor x, Tensor weight, Tensor weights, Tensor pooled, bool relu) -> Tensor[]");
 }
@@ -323,6 +445,10 @@ TORCH_LIBRARY(pepnet, m) {
 TORCH_LIBRARY_IMPL(pepnet, CPU, m) {
   m.impl("group_affine_forward", group_affine_forward);
   m.impl("group_affine_backward", group_affine_backward);
+  m.impl("bn_moments", bn_moments);
+  m.impl("bn_relu", bn_relu);
+  m.impl("bn_relu_grad_moments", bn_relu_grad_moments);
+  m.impl("bn_relu_backward", bn_relu_backward);
   m.impl("attention_pool_forward", attention_pool_forward);
   m.impl("attention_pool_backward", attention_pool_backward);
 }

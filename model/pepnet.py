@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pepnet.model import folded_bn, kernels, train_ops
+from pepnet.model import folded_bn, kernels, residual_block, train_ops
 from pepnet.model.config import PEPNetConfig
 from pepnet.model.sampling import Samples, gather_points, sample_stages, weigh_time
 
@@ -61,7 +61,12 @@ class ResidualBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, relu: bool = True) -> torch.Tensor:
         """relu: False leaves the final ReLU to the caller (a pooling that applies it as it reads)."""
-        if self.training and train_ops.enabled():  # the residual add in the expand layer's product
+        if self.training and train_ops.enabled():
+            widening = self.reduce.linear.out_features < self.expand.linear.out_features
+            if widening and kernels.takes(x) and not torch.is_autocast_enabled(x.device.type):
+                flat = x.reshape(-1, x.shape[-1])
+                return residual_block.residual_block(self.reduce, self.expand, flat, relu).view_as(x)
+            # the residual add in the expand layer's product
             return self.expand(self.reduce(x, relu=True), relu=relu, residual=x)
         # Plain calls: the export swaps both layers for Linears with BatchNorm folded in
         # (export/rewrites.py). In place where autograd allows it: the step's largest tensors.

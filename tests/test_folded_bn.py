@@ -90,13 +90,13 @@ def test_only_widening_layers_fold(monkeypatch: pytest.MonkeyPatch) -> None:
     """x^T x costs I^2 products a row: the folded form pays for layers with I < O only, in training
     at fp32 or fp64."""
     folded: list[tuple[int, int]] = []
-    original = folded_bn.linear_bn
+    original = folded_bn.fold
 
-    def recording(x, linear, *args):
-        folded.append((linear.in_features, linear.out_features))
-        return original(x, linear, *args)
+    def recording(x, weight, *args):  # every folded layer, in a LinearBN or model/residual_block.py
+        folded.append((weight.shape[1], weight.shape[0]))
+        return original(x, weight, *args)
 
-    monkeypatch.setattr(folded_bn, "linear_bn", recording)
+    monkeypatch.setattr(folded_bn, "fold", recording)
     block = ResidualBlock(32, 0.5).train()
     block(features(256, 32))
     assert folded == [(16, 32)]  # the expand layer, not the reduce
