@@ -136,12 +136,15 @@ def linear_bn(
     bn: nn.BatchNorm1d,
     relu: bool = False,
     residual: torch.Tensor | None = None,
+    weight: torch.Tensor | None = None,
+    bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """relu?(bn(linear(x)) + residual?) in training mode, x [M, I], residual [M, O]; updates bn's
     running statistics as BatchNorm does, the whole data-parallel batch's when bn is a
-    SyncBatchNorm."""
+    SyncBatchNorm. weight and bias, where given, stand for the linear layer's (a function of them)."""
     assert bn.weight is not None and bn.bias is not None
-    params = linear.weight, linear.bias, bn.weight, bn.bias
+    weight = linear.weight if weight is None else weight
+    params = weight, linear.bias if bias is None else bias, bn.weight, bn.bias
     out, mean, var = _LinearBN.apply(x, residual, relu, bn.eps, sync_batchnorm.synchronised(bn), *params)
     sync_batchnorm.update_running(bn, mean, var)
     return out

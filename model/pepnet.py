@@ -34,11 +34,7 @@ class LinearBN(nn.Module):
         flat = x.reshape(-1, shape[-1])
         res = None if residual is None else residual.reshape(flat.shape[0], -1)
         fast = self.training and train_ops.enabled()
-        # Folding BatchNorm into the product costs x^T x, I^2 products per row against the layer's
-        # I x O: worth it for the widening layers, where it saves the passes over the wide output.
-        # Its variance from x^T x needs fp32 or better: not under bf16 autocast.
-        widening = self.linear.in_features < self.linear.out_features
-        if fast and widening and not torch.is_autocast_enabled(x.device.type):
+        if self.folds(x):
             return folded_bn.linear_bn(flat, self.linear, self.bn, relu, res).reshape(*shape[:-1], -1)
         y = self.bn(
             train_ops.linear(flat, self.linear.weight, self.linear.bias) if fast else self.linear(flat)
@@ -48,6 +44,28 @@ class LinearBN(nn.Module):
         if relu:
             y = y.relu_()  # in place: these tensors are the largest of a training step
         return y.reshape(*shape[:-1], -1)
+
+    def folds(self, x: torch.Tensor) -> bool:
+        """Whether training folds BatchNorm into the product (model/folded_bn.py). That costs x^T x,
+        I^2 products per row against the layer's I x O: worth it for the widening layers, where it
+        saves the passes over the wide output. Its variance from x^T x needs fp32 or better: not
+        under bf16 autocast."""
+        widening = self.linear.in_features < self.linear.out_features
+        fast = self.training and train_ops.enabled()
+        return fast and widening and not torch.is_autocast_enabled(x.device.type)
+
+    def after_affine(self, units: torch.Tensor, affine: GeometricAffine) -> torch.Tensor:
+        """relu(self(affine's output)) in training, from units [..., 2C]: the grouped offsets
+        normalised without the affine's alpha and beta, then the centroid. alpha and beta fold into
+        the weights (as the export folds them, export/rewrites.py): their gradients come from the
+        weights', and none passes back over the [..., 2C] inputs."""
+        c = affine.alpha.numel()
+        w = self.linear.weight
+        weight = torch.cat([w[:, :c] * affine.alpha, w[:, c:]], dim=1)
+        bias = self.linear.bias + w[:, :c] @ affine.beta
+        flat = units.reshape(-1, units.shape[-1])
+        out = folded_bn.linear_bn(flat, self.linear, self.bn, True, None, weight, bias)
+        return out.reshape(*units.shape[:-1], -1)
 
 
 class ResidualBlock(nn.Module):
@@ -167,6 +185,11 @@ class Stage(nn.Module):
     ) -> torch.Tensor:
         # feats [B, N, C] and xyz [B, N, 3] (for self.xyz) of the N points; centre_idx [B, S] and
         # neighbours [B, S, K] index them, ascending
+        plain_points = not (self.xyz or feats.requires_grad)  # stage 1: the features are the points
+        if self.transfer is not None and plain_points and self.transfer.folds(feats) and kernels.takes(feats):
+            ones = torch.ones_like(self.affine.alpha)
+            units = kernels.group_affine(feats, centre_idx, neighbours, ones, torch.zeros_like(ones))
+            return self.extract(self.transfer.after_affine(units, self.affine))
         x = self.affine(feats, centre_idx, neighbours)  # [B, S, K, 2C]
         if self.xyz:
             assert xyz is not None
@@ -174,6 +197,10 @@ class Stage(nn.Module):
             x = torch.cat([x, offsets], dim=-1)  # [B, S, K, 2C + 3]
         if self.transfer is not None:
             x = self.transfer(x, relu=True)  # [B, S, K, D]
+        return self.extract(x)
+
+    def extract(self, x: torch.Tensor) -> torch.Tensor:
+        """The grouped features [B, S, K, D] -> [B, S, D]: local blocks, pooling, global blocks."""
         # the last local block's ReLU is the pooling's to apply, as it reads (model/kernels.py)
         for i, block in enumerate(self.local, start=1):
             x = block(x, relu=i < len(self.local))
