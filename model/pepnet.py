@@ -185,8 +185,10 @@ class Stage(nn.Module):
     ) -> torch.Tensor:
         # feats [B, N, C] and xyz [B, N, 3] (for self.xyz) of the N points; centre_idx [B, S] and
         # neighbours [B, S, K] index them, ascending
-        plain_points = not (self.xyz or feats.requires_grad)  # stage 1: the features are the points
-        if self.transfer is not None and plain_points and self.transfer.folds(feats) and kernels.takes(feats):
+        # Stage 1 in training: its features, the points, need no gradient, so the affine's alpha
+        # and beta can fold into the transfer layer's weights (LinearBN.after_affine)
+        constant = not (self.xyz or feats.requires_grad)
+        if self.transfer is not None and constant and self.transfer.folds(feats) and kernels.takes(feats):
             ones = torch.ones_like(self.affine.alpha)
             units = kernels.group_affine(feats, centre_idx, neighbours, ones, torch.zeros_like(ones))
             return self.extract(self.transfer.after_affine(units, self.affine))
