@@ -9,7 +9,8 @@ machine's noise falls on all alike:
   forms evaluation and the export use, unchanged since), glibc's default
   allocator;
 - "faster ops, 1 x 2 threads": one process with the training forms
-  (model/train_ops.py, model/folded_bn.py) and the freed memory kept
+  (model/train_ops.py, model/folded_bn.py, model/residual_block.py, the
+  fused kernels of model/kernels.cpp) and the freed memory kept
   (model/memory.py);
 - "faster ops, 2 x 1 thread": `pepnet train`'s default, two processes of one
   thread with 16 windows each in DistributedDataParallel (gloo on loopback),

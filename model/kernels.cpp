@@ -1,18 +1,24 @@
-// The training step's two per-group operations as CPU loops that read each group once: a stage's
-// grouping (gather, geometric affine, concatenation) and attention pooling over a group's
-// neighbours. model/kernels.py builds this file at first use, wraps it in autograd functions and
-// says why; tests/test_kernels.py holds both, and their gradients, to the plain forms in float64.
+// The training step's per-group operations as CPU loops that read each row once or twice: a
+// stage's grouping (gather, geometric affine, concatenation), a residual block's first BatchNorm +
+// ReLU, and attention pooling over a group's neighbours. model/kernels.py builds this file at first
+// use, wraps grouping and pooling in autograd functions and says why; model/residual_block.py uses
+// the BatchNorm loops. tests/test_kernels.py and tests/test_residual_block.py hold them, and their
+// gradients, to the plain forms in float64.
 //
 // A group (K neighbours of one centroid, C <= 512 channels) fits in the first-level cache, so each
 // loop keeps its rows there: where torch writes and reads back a tensor of the whole batch per step
 // (offsets, the normalised offsets, the concatenation; the scores, the weighted rows, two gradients
-// and their sum), these write only their outputs. Sums over many rows accumulate in double.
+// and their sum; BatchNorm's output, its ReLU's and their gradients), these write only their
+// outputs. Sums over many rows accumulate in double.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include <algorithm>
 #include <cmath>
+#include <initializer_list>
+#include <tuple>
+#include <utility>
 #include <vector>
 
 namespace {
@@ -22,6 +28,13 @@ using at::Tensor;
 void check(const Tensor& t, const char* name, int64_t dim) {
   TORCH_CHECK(t.device().is_cpu() && t.is_contiguous() && t.dim() == dim, name,
               ": must be a contiguous CPU tensor of ", dim, " dimensions, got ", t.sizes());
+}
+
+// a per-channel parameter of n numbers, in the dtype of the rows it applies to
+void check_vector(const Tensor& t, const char* name, int64_t n, const Tensor& rows) {
+  TORCH_CHECK(t.is_contiguous() && t.numel() == n && t.scalar_type() == rows.scalar_type(), name,
+              ": must hold ", n, " contiguous numbers of ", rows.scalar_type(), ", got ", t.sizes(), " of ",
+              t.scalar_type());
 }
 
 // Partial sums over [0, n) in a fixed number of chunks, so that the result does not depend on the
@@ -51,8 +64,7 @@ struct Groups {
   const T* centre(int64_t b, int64_t s) const { return row(b, ctr[b * S + s]); }
 };
 
-template <typename T>
-Groups<T> groups(const Tensor& feats, const Tensor& nbr, const Tensor& ctr) {
+void check_groups(const Tensor& feats, const Tensor& nbr, const Tensor& ctr) {
   check(feats, "feats", 3);
   check(nbr, "neighbours", 3);
   check(ctr, "centres", 2);
@@ -60,6 +72,11 @@ Groups<T> groups(const Tensor& feats, const Tensor& nbr, const Tensor& ctr) {
               "neighbours, centres: must be int64");
   TORCH_CHECK(nbr.size(0) == feats.size(0) && ctr.size(0) == feats.size(0) && ctr.size(1) == nbr.size(1),
               "neighbours [B, S, K] and centres [B, S] must match feats [B, N, C]");
+}
+
+template <typename T>
+Groups<T> groups(const Tensor& feats, const Tensor& nbr, const Tensor& ctr) {
+  check_groups(feats, nbr, ctr);
   return {feats.data_ptr<T>(), nbr.data_ptr<int64_t>(), ctr.data_ptr<int64_t>(), feats.size(0),
           feats.size(1), feats.size(2), nbr.size(1), nbr.size(2)};
 }
@@ -67,6 +84,12 @@ Groups<T> groups(const Tensor& feats, const Tensor& nbr, const Tensor& ctr) {
 // -> x [B, S, K, 2C], stats [B, 2]: each sample's mean and unbiased std of its offsets
 std::vector<Tensor> group_affine_forward(const Tensor& feats, const Tensor& nbr, const Tensor& ctr,
                                          const Tensor& alpha, const Tensor& beta, double eps) {
+  check_groups(feats, nbr, ctr);
+  for (const Tensor* idx : {&nbr, &ctr})  // the loops read feats' rows at these, here and backward
+    TORCH_CHECK(idx->numel() == 0 || (idx->min().item<int64_t>() >= 0 && idx->max().item<int64_t>() < feats.size(1)),
+                "neighbours, centres: must index feats' ", feats.size(1), " points");
+  check_vector(alpha, "alpha", feats.size(2), feats);
+  check_vector(beta, "beta", feats.size(2), feats);
   Tensor x = at::empty({feats.size(0), nbr.size(1), nbr.size(2), 2 * feats.size(2)}, feats.options());
   Tensor stats = at::empty({feats.size(0), 2}, feats.options());
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "group_affine_forward", [&] {
@@ -128,6 +151,11 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
                                           const Tensor& ctr, const Tensor& alpha, const Tensor& stats,
                                           double eps) {
   check(dx, "grad", 4);
+  check_vector(alpha, "alpha", feats.size(2), feats);
+  check_vector(stats, "stats", 2 * feats.size(0), feats);
+  TORCH_CHECK(dx.size(0) == feats.size(0) && dx.size(1) == nbr.size(1) && dx.size(2) == nbr.size(2) &&
+                  dx.size(3) == 2 * feats.size(2),
+              "grad: must be [B, S, K, 2C], got ", dx.sizes());
   Tensor dfeats = at::zeros_like(feats);
   Tensor dalpha = at::empty_like(alpha), dbeta = at::empty_like(alpha);
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "group_affine_backward", [&] {
@@ -237,8 +265,18 @@ Tensor bn_moments(const Tensor& y) {
 }
 
 // -> relu(scale y + shift) [M, H]
-Tensor bn_relu(const Tensor& y, const Tensor& scale, const Tensor& shift) {
+// y [M, H] and the per-channel parameters of the BatchNorm loops
+void check_bn(const Tensor& y, const Tensor& grad, std::initializer_list<std::pair<const char*, const Tensor*>> params) {
   check(y, "y", 2);
+  if (grad.defined()) {
+    check(grad, "grad", 2);
+    TORCH_CHECK(grad.sizes() == y.sizes(), "grad: must be the shape of y, ", y.sizes(), ", got ", grad.sizes());
+  }
+  for (const auto& [name, t] : params) check_vector(*t, name, y.size(1), y);
+}
+
+Tensor bn_relu(const Tensor& y, const Tensor& scale, const Tensor& shift) {
+  check_bn(y, Tensor(), {{"scale", &scale}, {"shift", &shift}});
   const int64_t M = y.size(0), H = y.size(1);
   Tensor h = at::empty_like(y);
   AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_relu", [&] {
@@ -258,8 +296,7 @@ Tensor bn_relu(const Tensor& y, const Tensor& scale, const Tensor& shift) {
 // h > 0 (the pre-activation, recomputed from y) and 0 elsewhere
 Tensor bn_relu_grad_moments(const Tensor& dh, const Tensor& y, const Tensor& scale, const Tensor& shift,
                             const Tensor& mean) {
-  check(dh, "grad", 2);
-  check(y, "y", 2);
+  check_bn(y, dh, {{"scale", &scale}, {"shift", &shift}, {"mean", &mean}});
   const int64_t M = y.size(0), H = y.size(1);
   Tensor out = at::empty({2, H}, y.options().dtype(at::kDouble));
   AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_relu_grad_moments", [&] {
@@ -289,8 +326,7 @@ Tensor bn_relu_grad_moments(const Tensor& dh, const Tensor& y, const Tensor& sca
 // folded into k and b per channel
 Tensor bn_relu_backward(const Tensor& dh, const Tensor& y, const Tensor& scale, const Tensor& shift,
                         const Tensor& mean, const Tensor& k, const Tensor& b) {
-  check(dh, "grad", 2);
-  check(y, "y", 2);
+  check_bn(y, dh, {{"scale", &scale}, {"shift", &shift}, {"mean", &mean}, {"k", &k}, {"b", &b}});
   const int64_t M = y.size(0), H = y.size(1);
   Tensor dy = at::empty_like(y);
   AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_relu_backward", [&] {
@@ -335,6 +371,8 @@ void with_relu(bool relu, F f) {
 std::vector<Tensor> attention_pool_forward(const Tensor& x, const Tensor& w, const Tensor& bias, bool relu) {
   check(x, "x", 3);
   const int64_t G = x.size(0), L = x.size(1), D = x.size(2);
+  check_vector(w, "weight", D, x);
+  check_vector(bias, "bias", 1, x);
   Tensor pooled = at::empty({G, D}, x.options()), weights = at::empty({G, L}, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "attention_pool_forward", [&] {
     const scalar_t* xs = x.data_ptr<scalar_t>();
@@ -376,9 +414,15 @@ std::vector<Tensor> attention_pool_backward(const Tensor& dpooled, const Tensor&
                                             const Tensor& w, const Tensor& weights, const Tensor& pooled,
                                             bool relu) {
   check(x, "x", 3);
-  check(dpooled, "grad", 2);
-  check(dweights, "grad of the weights", 2);
   const int64_t G = x.size(0), L = x.size(1), D = x.size(2);
+  check_vector(w, "weight", D, x);
+  for (const auto& [name, t, rows, width] :
+       {std::tuple{"grad", &dpooled, G, D}, {"pooled", &pooled, G, D}, {"grad of the weights", &dweights, G, L},
+        {"weights", &weights, G, L}}) {
+    check(*t, name, 2);
+    TORCH_CHECK(t->size(0) == rows && t->size(1) == width, name, ": must be [", rows, ", ", width, "], got ",
+                t->sizes());
+  }
   Tensor dx = at::empty_like(x), dw = at::empty_like(w), db = at::empty({1}, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "attention_pool_backward", [&] {
     const scalar_t* xs = x.data_ptr<scalar_t>();

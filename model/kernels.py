@@ -1,23 +1,25 @@
-"""Two of the training step's per-group operations as fused CPU loops (model/kernels.cpp).
+"""The training step's per-group operations as fused CPU loops (model/kernels.cpp): building them,
+and grouping and pooling as autograd functions (model/residual_block.py uses the BatchNorm loops).
 
 A stage groups its points (gather the K neighbours and the centroid, the
 geometric affine, the concatenation) and pools each group (a score per
 neighbour, a softmax over them, the weighted sum). In torch ops each of these
 writes and reads back tensors of the whole batch: [B, S, K, C] offsets, their
 normalisation, the concatenation, the gradients of each and their sums.
-Those are 25-100 MB each, so every pass runs at memory speed: 45% of a
-PEPNet-tiny step went to these two (measured, docs/RESULTS.md). A group is a
+Those are 25-100 MB each at 32 windows, so every pass runs at memory speed:
+over a third of a PEPNet-tiny step went to these two (docs/RESULTS.md,
+training speed). A group is a
 few kilobytes, so these loops keep it in the first-level cache and write only
 their outputs; the previous stage's features they gather from stay in the
 second-level cache.
 
 The C++ file is built at first use by torch's extension builder (the C++
 compiler the project already needs; `make install` builds it ahead) and
-cached in torch's extension folder. Where it cannot be built, or for tensors
-it does not take (not on the CPU, not float32/float64), `available()` is
-False and the network keeps its torch forms (model/train_ops.py). Both
-functions equal the plain forms to float rounding, gradients included
-(tests/test_kernels.py, in float64).
+cached in torch's extension folder. Where it cannot be built (`available()`
+is False, with a warning), or for tensors it does not take (not on the CPU,
+not float32/float64: `takes()`), the network keeps its torch forms
+(model/train_ops.py). Both functions equal the plain forms to float
+rounding, gradients included (tests/test_kernels.py, in float64).
 """
 
 from __future__ import annotations

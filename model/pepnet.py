@@ -83,7 +83,7 @@ class ResidualBlock(nn.Module):
             widening = self.reduce.linear.out_features < self.expand.linear.out_features
             if widening and kernels.takes(x) and not torch.is_autocast_enabled(x.device.type):
                 flat = x.reshape(-1, x.shape[-1])
-                return residual_block.residual_block(self.reduce, self.expand, flat, relu).view_as(x)
+                return residual_block.residual_block(self, flat, relu).view_as(x)
             # the residual add in the expand layer's product
             return self.expand(self.reduce(x, relu=True), relu=relu, residual=x)
         # Plain calls: the export swaps both layers for Linears with BatchNorm folded in

@@ -24,12 +24,14 @@ tests/test_residual_block.py holds it to the layers' plain forms in float64.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
-from torch import nn
 
 from pepnet.model import folded_bn, sync_batchnorm, train_ops
+
+if TYPE_CHECKING:
+    from pepnet.model.pepnet import ResidualBlock
 
 
 def _whole_batch(sums: torch.Tensor, sync: bool) -> torch.Tensor:
@@ -85,14 +87,14 @@ class _ResidualBlock(torch.autograd.Function):
         return dx, None, None, None, None, *reduce_grads, *expand_grads
 
 
-def residual_block(reduce: nn.Module, expand: nn.Module, x: torch.Tensor, relu: bool) -> torch.Tensor:
-    """relu?(x + expand(relu(reduce(x)))) in training, x [M, C], with the LinearBN layers' parameters;
-    updates both BatchNorms' running statistics as BatchNorm does (the whole data-parallel batch's
-    when they are SyncBatchNorms)."""
+def residual_block(block: ResidualBlock, x: torch.Tensor, relu: bool) -> torch.Tensor:
+    """block(x, relu) in training, x [M, C]; updates both BatchNorms' running statistics as BatchNorm
+    does (the whole data-parallel batch's when they are SyncBatchNorms)."""
+    reduce, expand = block.reduce, block.expand
     bn1, bn2 = reduce.bn, expand.bn
     sync = sync_batchnorm.synchronised(bn1)
-    params = (reduce.linear.weight, reduce.linear.bias, bn1.weight, bn1.bias)
-    params += (expand.linear.weight, expand.linear.bias, bn2.weight, bn2.bias)
+    params = [reduce.linear.weight, reduce.linear.bias, bn1.weight, bn1.bias]
+    params += [expand.linear.weight, expand.linear.bias, bn2.weight, bn2.bias]
     z, mean1, var1, mean2, var2 = _ResidualBlock.apply(x, relu, sync, bn1.eps, bn2.eps, *params)
     sync_batchnorm.update_running(bn1, mean1, var1)
     sync_batchnorm.update_running(bn2, mean2, var2)

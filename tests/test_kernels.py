@@ -169,3 +169,20 @@ def test_without_a_compiler_training_keeps_the_torch_forms(monkeypatch, caplog) 
         monkeypatch.undo()
         kernels.available.cache_clear()
         assert kernels.available()
+
+
+def test_inputs_they_cannot_take_are_errors_that_name_the_field() -> None:
+    feats, centres, neighbours = groups(torch.float32)
+    alpha, beta = torch.ones(5), torch.zeros(5)
+    bad = neighbours.clone()
+    bad[1, 2, 3] = feats.shape[1]  # one past the last point: the loop would read outside feats
+    with pytest.raises(RuntimeError, match="neighbours, centres: must index feats' 50 points"):
+        kernels.group_affine(feats, centres, bad, alpha, beta)
+    with pytest.raises(RuntimeError, match="alpha: must hold 5 contiguous numbers"):
+        kernels.group_affine(feats, centres, neighbours, torch.ones(4), beta)
+    pool = AttentionPool(6)
+    with pytest.raises(RuntimeError, match="weight: must hold 5 contiguous numbers"):
+        kernels.attention_pool(torch.zeros(2, 3, 5), pool.score)
+    y = torch.zeros(10, 4)
+    with pytest.raises(RuntimeError, match="shift: must hold 4 contiguous numbers of Float"):
+        torch.ops.pepnet.bn_relu(y, torch.ones(4), torch.zeros(4, dtype=torch.float64))

@@ -42,9 +42,10 @@ def test_output_shape(batch):
 def test_gradients_reach_every_parameter():
     model = build("pepnet-tiny").train()
     model(torch.from_numpy(random_windows(4))).square().sum().backward()
-    # A softmax ignores a shift of its scores, so the bias of each attention score layer has an
-    # exact-zero gradient in exact arithmetic (what is left is rounding): it must be reached, not moved.
-    shift_invariant = {n for n in dict(model.named_parameters()) if n.endswith("score.bias")}
+    # A softmax ignores a shift of its scores, and BatchNorm a shift of its input, so the bias of each
+    # attention score layer and of each Linear before a BatchNorm has an exact-zero gradient in exact
+    # arithmetic (what is left is rounding, or none): it must be reached, not moved.
+    shift_invariant = {n for n in dict(model.named_parameters()) if n.endswith(("score.bias", "linear.bias"))}
     assert shift_invariant and all(model.get_parameter(n).grad is not None for n in shift_invariant)
     missing = [
         n
