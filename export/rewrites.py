@@ -110,7 +110,7 @@ class PortableStage(nn.Module):
         flat = grouped - repeated  # GeometricAffine's offsets, [B, S * K * C]: no broadcast over small axes
         mean = flat.mean(dim=-1, keepdim=True)  # Tensor.std (unbiased) with a constant count
         std = ((flat - mean).square().sum(dim=-1, keepdim=True) / (s * k * c - 1)).sqrt()
-        scaled = (flat / (std + 1e-5)).reshape(-1, c)  # by one number per window
+        scaled = (flat / (std + st.affine.EPS)).reshape(-1, c)  # by one number per window
         if self.transfer is None:
             scaled = torch.addcmul(st.affine.beta, scaled, st.affine.alpha)
         x = torch.cat([scaled, repeated.reshape(-1, c)], dim=-1)  # [B * S * K, 2C]: GeometricAffine's output

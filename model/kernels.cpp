@@ -292,6 +292,12 @@ Tensor bn_relu(const Tensor& y, const Tensor& scale, const Tensor& shift) {
   return h;
 }
 
+// dz = dh where a y + c > 0 (ReLU's mask, from its input), 0 elsewhere: one row of H
+template <typename T>
+inline void relu_grad(const T* y, const T* dh, const T* a, const T* c, T* dz, int64_t H) {
+  for (int64_t j = 0; j < H; ++j) dz[j] = y[j] * a[j] + c[j] > T(0) ? dh[j] : T(0);
+}
+
 // dh [M, H] the gradient at h -> [2, H] float64: sum(dz) and sum(dz (y - mean)), with dz = dh where
 // h > 0 (the pre-activation, recomputed from y) and 0 elsewhere
 Tensor bn_relu_grad_moments(const Tensor& dh, const Tensor& y, const Tensor& scale, const Tensor& shift,
@@ -310,7 +316,7 @@ Tensor bn_relu_grad_moments(const Tensor& dh, const Tensor& y, const Tensor& sca
       for (int64_t i = i0; i < i1; ++i) {
         const scalar_t* yi = ys + i * H;
         const scalar_t* di = ds + i * H;
-        for (int64_t j = 0; j < H; ++j) dz[j] = yi[j] * a[j] + c[j] > scalar_t(0) ? di[j] : scalar_t(0);
+        relu_grad(yi, di, a, c, dz.data(), H);
         for (int64_t j = 0; j < H; ++j) {
           acc[j] += double(dz[j]);
           acc[H + j] += double(dz[j] * (yi[j] - mu[j]));
@@ -343,7 +349,7 @@ Tensor bn_relu_backward(const Tensor& dh, const Tensor& y, const Tensor& scale, 
       for (int64_t i = i0; i < i1; ++i) {
         const scalar_t* yi = ys + i * H;
         const scalar_t* di = ds + i * H;
-        for (int64_t j = 0; j < H; ++j) dz[j] = yi[j] * a[j] + c[j] > scalar_t(0) ? di[j] : scalar_t(0);
+        relu_grad(yi, di, a, c, dz.data(), H);
         for (int64_t j = 0; j < H; ++j) out[i * H + j] = a[j] * dz[j] + ks[j] * (yi[j] - mu[j]) + bs[j];
       }
     });

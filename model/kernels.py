@@ -37,7 +37,6 @@ import torch
 
 log = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("kernels.cpp")
-EPS = 1e-5  # GeometricAffine's: alpha * offsets / (std + EPS) + beta
 
 
 @functools.cache
@@ -75,29 +74,31 @@ class _GroupAffine(torch.autograd.Function):
     @staticmethod
     def forward(  # type: ignore[override]
         ctx: Any, feats: torch.Tensor, centres: torch.Tensor, neighbours: torch.Tensor,
-        alpha: torch.Tensor, beta: torch.Tensor,
+        alpha: torch.Tensor, beta: torch.Tensor, eps: float,
     ) -> torch.Tensor:  # fmt: skip
-        x, stats = torch.ops.pepnet.group_affine_forward(feats, neighbours, centres, alpha, beta, EPS)
+        x, stats = torch.ops.pepnet.group_affine_forward(feats, neighbours, centres, alpha, beta, eps)
         ctx.save_for_backward(feats, centres, neighbours, alpha, stats)
+        ctx.eps = eps
         return x
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor):  # type: ignore[override]
         feats, centres, neighbours, alpha, stats = ctx.saved_tensors
         dfeats, dalpha, dbeta = torch.ops.pepnet.group_affine_backward(
-            grad.contiguous(), feats, neighbours, centres, alpha, stats, EPS
+            grad.contiguous(), feats, neighbours, centres, alpha, stats, ctx.eps
         )
-        return dfeats, None, None, dalpha, dbeta
+        return dfeats, None, None, dalpha, dbeta, None
 
 
 def group_affine(
     feats: torch.Tensor, centres: torch.Tensor, neighbours: torch.Tensor, alpha: torch.Tensor,
-    beta: torch.Tensor,
+    beta: torch.Tensor, eps: float,
 ) -> torch.Tensor:  # fmt: skip
     """feats [B, N, C], centres [B, S] and neighbours [B, S, K] indexing N -> [B, S, K, 2C]: the
-    neighbours' offsets from their centroid, alpha * offsets / (std + EPS) + beta with one std per
+    neighbours' offsets from their centroid, alpha * offsets / (std + eps) + beta with one std per
     sample, then the centroid's features (GeometricAffine's plain form)."""
-    return _GroupAffine.apply(feats.contiguous(), centres.contiguous(), neighbours.contiguous(), alpha, beta)
+    args = feats.contiguous(), centres.contiguous(), neighbours.contiguous(), alpha, beta, eps
+    return _GroupAffine.apply(*args)
 
 
 class _AttentionPool(torch.autograd.Function):

@@ -95,6 +95,8 @@ class ResidualBlock(nn.Module):
 class GeometricAffine(nn.Module):
     """PointMLP's standardisation of a group around its centroid, then the centroid concatenated."""
 
+    EPS = 1e-5  # alpha * offsets / (std + EPS) + beta
+
     def __init__(self, channels: int):
         super().__init__()
         self.alpha = nn.Parameter(torch.ones(channels))
@@ -105,7 +107,7 @@ class GeometricAffine(nn.Module):
     ) -> torch.Tensor:
         # feats [B, N, C]; centre_idx [B, S] and neighbours [B, S, K] index its points
         if self.training and train_ops.enabled() and kernels.takes(feats):
-            return kernels.group_affine(feats, centre_idx, neighbours, self.alpha, self.beta)
+            return kernels.group_affine(feats, centre_idx, neighbours, self.alpha, self.beta, self.EPS)
         grouped, centre = gather_points(feats, neighbours), gather_points(feats, centre_idx)
         b, _, k, _ = grouped.shape  # grouped [B, S, K, C], centre [B, S, C]
         offsets = grouped - centre.unsqueeze(2)
@@ -113,7 +115,7 @@ class GeometricAffine(nn.Module):
             std = train_ops.per_sample_std(offsets).reshape(b, 1, 1, 1)
         else:
             std = offsets.reshape(b, -1).std(dim=-1).reshape(b, 1, 1, 1)  # one std per sample
-        offsets = torch.addcmul(self.beta, offsets, self.alpha / (std + 1e-5))  # one pass over the groups
+        offsets = torch.addcmul(self.beta, offsets, self.alpha / (std + self.EPS))  # one pass over the groups
         return torch.cat([offsets, centre.unsqueeze(2).expand(-1, -1, k, -1)], dim=-1)  # [B, S, K, 2C]
 
 
@@ -190,7 +192,9 @@ class Stage(nn.Module):
         constant = not (self.xyz or feats.requires_grad)
         if self.transfer is not None and constant and self.transfer.folds(feats) and kernels.takes(feats):
             ones = torch.ones_like(self.affine.alpha)
-            units = kernels.group_affine(feats, centre_idx, neighbours, ones, torch.zeros_like(ones))
+            units = kernels.group_affine(
+                feats, centre_idx, neighbours, ones, torch.zeros_like(ones), self.affine.EPS
+            )
             return self.extract(self.transfer.after_affine(units, self.affine))
         x = self.affine(feats, centre_idx, neighbours)  # [B, S, K, 2C]
         if self.xyz:

@@ -16,6 +16,8 @@ cores with AVX2 (bench/bench_train.py, docs/RESULTS.md, training speed):
 - `attention_pool`: the softmax-weighted sum over K neighbours; for narrow
   features a multiply and a sum beat a batch of [1, K] x [K, D] products
   (3x at D = 16), for wide ones the products win.
+On the CPU, where model/kernels.cpp is built, its loops take the place of
+the last two (the grouping and the pooling whole); these serve GPUs.
 
 The network takes these forms when `self.training and train_ops.enabled()`;
 `plain()` turns them off for a block of code: the benchmark's baseline step

@@ -56,7 +56,8 @@ def test_group_affine_is_the_plain_grouping_in_float64() -> None:
     affine = affine_module(feats.shape[-1], torch.float64)
     leaves = [feats, affine.alpha, affine.beta]
     fused = outputs_and_grads(
-        lambda: kernels.group_affine(feats, centres, neighbours, affine.alpha, affine.beta), leaves
+        lambda: kernels.group_affine(feats, centres, neighbours, affine.alpha, affine.beta, affine.EPS),
+        leaves,
     )
     plain = outputs_and_grads(lambda: affine(feats, centres, neighbours), leaves)
     assert fused[0].shape == (3, 12, 8, 10)
@@ -84,7 +85,7 @@ def test_the_gradients_are_the_numerical_ones() -> None:
     alpha, beta = torch.rand(3, dtype=torch.float64) + 0.5, torch.randn(3, dtype=torch.float64)
     leaves = tuple(t.requires_grad_() for t in (feats, alpha, beta))
     assert torch.autograd.gradcheck(
-        lambda f, a, b: kernels.group_affine(f, centres, neighbours, a, b), leaves
+        lambda f, a, b: kernels.group_affine(f, centres, neighbours, a, b, 1e-5), leaves
     )
     x = torch.randn(4, 6, 3, dtype=torch.float64, requires_grad=True)
     score = torch.nn.Linear(3, 1).double()
@@ -99,7 +100,7 @@ def test_float32_is_as_close_as_the_plain_form() -> None:
     exact = affine(feats, centres, neighbours)
     affine32 = affine_module(32, torch.float32)
     f32 = feats.float()
-    fused = kernels.group_affine(f32, centres, neighbours, affine32.alpha, affine32.beta)
+    fused = kernels.group_affine(f32, centres, neighbours, affine32.alpha, affine32.beta, affine32.EPS)
     plain = affine32(f32, centres, neighbours)
     err = lambda t: ((t.double() - exact).abs().max() / exact.abs().max()).item()  # noqa: E731
     assert err(fused) <= max(2 * err(plain), 1e-6)
@@ -115,7 +116,8 @@ def test_the_results_do_not_depend_on_the_thread_count() -> None:
     def run() -> list[torch.Tensor]:
         return outputs_and_grads(
             lambda: kernels.attention_pool(
-                kernels.group_affine(feats, centres, neighbours, affine.alpha, affine.beta), pool.score
+                kernels.group_affine(feats, centres, neighbours, affine.alpha, affine.beta, affine.EPS),
+                pool.score,
             ),
             leaves,
         )
@@ -177,9 +179,9 @@ def test_inputs_they_cannot_take_are_errors_that_name_the_field() -> None:
     bad = neighbours.clone()
     bad[1, 2, 3] = feats.shape[1]  # one past the last point: the loop would read outside feats
     with pytest.raises(RuntimeError, match="neighbours, centres: must index feats' 50 points"):
-        kernels.group_affine(feats, centres, bad, alpha, beta)
+        kernels.group_affine(feats, centres, bad, alpha, beta, 1e-5)
     with pytest.raises(RuntimeError, match="alpha: must hold 5 contiguous numbers"):
-        kernels.group_affine(feats, centres, neighbours, torch.ones(4), beta)
+        kernels.group_affine(feats, centres, neighbours, torch.ones(4), beta, 1e-5)
     pool = AttentionPool(6)
     with pytest.raises(RuntimeError, match="weight: must hold 5 contiguous numbers"):
         kernels.attention_pool(torch.zeros(2, 3, 5), pool.score)
