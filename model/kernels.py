@@ -8,14 +8,15 @@ writes and reads back tensors of the whole batch: [B, S, K, C] offsets, their
 normalisation, the concatenation, the gradients of each and their sums.
 Those are 25-100 MB each at 32 windows, so every pass runs at memory speed:
 over a third of a PEPNet-tiny step went to these two (docs/RESULTS.md,
-training speed). A group is a
-few kilobytes, so these loops keep it in the first-level cache and write only
-their outputs; the previous stage's features they gather from stay in the
-second-level cache.
+training speed). A group is a few kilobytes, so these loops keep it in the
+first-level cache and write only their outputs; the previous stage's
+features they gather from stay in the second-level cache.
 
 The C++ file is built at first use by torch's extension builder (the C++
-compiler the project already needs; `make install` builds it ahead) and
-cached in torch's extension folder. Where it cannot be built (`available()`
+compiler the project already needs; `make install` builds it ahead) for
+this machine's CPU (`-march=native`) and cached in torch's extension folder
+(`TORCH_EXTENSIONS_DIR`, by default under ~/.cache: set it per machine
+where machines of different CPUs share a home). Where it cannot be built (`available()`
 is False, with a warning), or for tensors it does not take (not on the CPU,
 not float32/float64: `takes()`), the network keeps its torch forms
 (model/train_ops.py). Both functions equal the plain forms to float
