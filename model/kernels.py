@@ -29,7 +29,6 @@ import functools
 import logging
 import os
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -58,7 +57,7 @@ def available() -> bool:
             is_python_module=False,
             verbose=False,
         )
-    except (OSError, RuntimeError, ImportError, subprocess.CalledProcessError) as e:
+    except Exception as e:  # no compiler, no ninja, a compile or load error: torch's forms serve
         log.warning("the fused training kernels could not be built (%s); training uses torch's forms", e)
         return False
     return True
