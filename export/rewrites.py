@@ -30,13 +30,11 @@ def folded_linear(linear: nn.Linear, bn: nn.BatchNorm1d) -> nn.Linear:
 def affine_folded(transfer: nn.Module, affine: GeometricAffine) -> nn.Linear:
     """One Linear equal to transfer (folded) after the affine's alpha * u + beta on its first C inputs."""
     assert isinstance(transfer, nn.Linear)  # BatchNorm folded already
-    c = affine.alpha.numel()
-    weight, bias = transfer.weight.double().clone(), transfer.bias.double()
     out = nn.Linear(transfer.in_features, transfer.out_features)
     with torch.no_grad():
-        out.bias.copy_(bias + weight[:, :c] @ affine.beta.double())
-        weight[:, :c] *= affine.alpha.double()
+        weight, bias = affine.fold_into(transfer.weight.double(), transfer.bias.double())
         out.weight.copy_(weight)
+        out.bias.copy_(bias)
     return out
 
 

@@ -66,9 +66,7 @@ def fold(
     """x's moments (the whole batch's when `sync`), y's batch statistics from them, the folded weights."""
     rows, i = x.shape  # x [M, I]
     sx, sxx = x.sum(0).double(), (x.t() @ x).double()  # [I], [I, I]
-    moments = torch.cat([sx, sxx.flatten(), sx.new_tensor([rows])])
-    if sync:
-        moments = sync_batchnorm.gather(moments).sum(0)  # the whole batch's
+    moments = sync_batchnorm.total(torch.cat([sx, sxx.flatten(), sx.new_tensor([rows])]), sync)
     count = moments[-1]
     mean_x = moments[:i] / count
     cov = moments[i:-1].view(i, i) / count - torch.outer(mean_x, mean_x)
@@ -93,9 +91,7 @@ def gradients(
     s_own = dz.sum(0).double()
     g = train_ops.weight_gradient(dz, x).double()  # dz^T x [O, I]
     t_own = ((g * f.w).sum(1) + f.centre * s_own) * f.invstd  # sum(dz xhat)
-    s, t = s_own, t_own
-    if f.sync:
-        s, t = sync_batchnorm.gather(torch.cat([s_own, t_own])).sum(0).chunk(2)
+    s, t = sync_batchnorm.total(torch.cat([s_own, t_own]), f.sync).chunk(2)
     e = f.scale * t * f.invstd / f.count
     c = f.scale * s / f.count + e * f.centre
     grad_x = None

@@ -55,14 +55,10 @@ class LinearBN(nn.Module):
         return fast and widening and not torch.is_autocast_enabled(x.device.type)
 
     def after_affine(self, units: torch.Tensor, affine: GeometricAffine) -> torch.Tensor:
-        """relu(self(affine's output)) in training, from units [..., 2C]: the grouped offsets
-        normalised without the affine's alpha and beta, then the centroid. alpha and beta fold into
-        the weights (as the export folds them, export/rewrites.py): their gradients come from the
-        weights', and none passes back over the [..., 2C] inputs."""
-        c = affine.alpha.numel()
-        w = self.linear.weight
-        weight = torch.cat([w[:, :c] * affine.alpha, w[:, c:]], dim=1)
-        bias = self.linear.bias + w[:, :c] @ affine.beta
+        """relu(self(affine's output)) in training, from affine.units [..., 2C]: alpha and beta fold
+        into the weights (as in the export): their gradients come from the weights', and none passes
+        back over the [..., 2C] inputs."""
+        weight, bias = affine.fold_into(self.linear.weight, self.linear.bias)
         flat = units.reshape(-1, units.shape[-1])
         out = folded_bn.linear_bn(flat, self.linear, self.bn, True, None, weight, bias)
         return out.reshape(*units.shape[:-1], -1)
@@ -80,8 +76,7 @@ class ResidualBlock(nn.Module):
     def forward(self, x: torch.Tensor, relu: bool = True) -> torch.Tensor:
         """relu: False leaves the final ReLU to the caller (a pooling that applies it as it reads)."""
         if self.training and train_ops.enabled():
-            widening = self.reduce.linear.out_features < self.expand.linear.out_features
-            if widening and kernels.takes(x) and not torch.is_autocast_enabled(x.device.type):
+            if self.expand.folds(x) and kernels.takes(x):  # the block's step as one function
                 flat = x.reshape(-1, x.shape[-1])
                 return residual_block.residual_block(self, flat, relu).view_as(x)
             # the residual add in the expand layer's product
@@ -117,6 +112,19 @@ class GeometricAffine(nn.Module):
             std = offsets.reshape(b, -1).std(dim=-1).reshape(b, 1, 1, 1)  # one std per sample
         offsets = torch.addcmul(self.beta, offsets, self.alpha / (std + self.EPS))  # one pass over the groups
         return torch.cat([offsets, centre.unsqueeze(2).expand(-1, -1, k, -1)], dim=-1)  # [B, S, K, 2C]
+
+    def units(self, feats: torch.Tensor, centre_idx: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+        """The training grouping without alpha and beta (offsets / (std + EPS), then the centroid), for
+        a layer that takes them into its weights (fold_into); model/kernels.cpp's loop."""
+        ones = torch.ones_like(self.alpha)
+        return kernels.group_affine(feats, centre_idx, neighbours, ones, torch.zeros_like(ones), self.EPS)
+
+    def fold_into(self, weight: torch.Tensor, bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A layer's weight [O, 2C] and bias [O] on this affine's output, as the weight and bias that
+        give the same on its units: alpha scales the first C columns, beta moves the bias."""
+        c = self.alpha.numel()
+        alpha, beta = self.alpha.to(weight.dtype), self.beta.to(weight.dtype)
+        return torch.cat([weight[:, :c] * alpha, weight[:, c:]], dim=1), bias + weight[:, :c] @ beta
 
 
 class AttentionPool(nn.Module):
@@ -191,10 +199,7 @@ class Stage(nn.Module):
         # and beta can fold into the transfer layer's weights (LinearBN.after_affine)
         constant = not (self.xyz or feats.requires_grad)
         if self.transfer is not None and constant and self.transfer.folds(feats) and kernels.takes(feats):
-            ones = torch.ones_like(self.affine.alpha)
-            units = kernels.group_affine(
-                feats, centre_idx, neighbours, ones, torch.zeros_like(ones), self.affine.EPS
-            )
+            units = self.affine.units(feats, centre_idx, neighbours)
             return self.extract(self.transfer.after_affine(units, self.affine))
         x = self.affine(feats, centre_idx, neighbours)  # [B, S, K, 2C]
         if self.xyz:

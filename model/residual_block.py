@@ -34,10 +34,6 @@ if TYPE_CHECKING:
     from pepnet.model.pepnet import ResidualBlock
 
 
-def _whole_batch(sums: torch.Tensor, sync: bool) -> torch.Tensor:
-    return sync_batchnorm.gather(sums).sum(0) if sync else sums
-
-
 class _ResidualBlock(torch.autograd.Function):
     @staticmethod
     def forward(  # type: ignore[override]
@@ -48,7 +44,7 @@ class _ResidualBlock(torch.autograd.Function):
         dtype, rows, hidden = x.dtype, x.shape[0], w1.shape[0]
         y = train_ops.product(x, w1, b1)  # [M, H]
         own = torch.ops.pepnet.bn_moments(y)  # [2, H]: sum(y), sum(y^2)
-        moments = _whole_batch(torch.cat([own.flatten(), own.new_tensor([rows])]), sync)
+        moments = sync_batchnorm.total(torch.cat([own.flatten(), own.new_tensor([rows])]), sync)
         count = moments[-1]
         mean = moments[:hidden] / count
         var = (moments[hidden:-1] / count - mean * mean).clamp_min(0)
@@ -72,7 +68,7 @@ class _ResidualBlock(torch.autograd.Function):
         dz = grad.contiguous() if z is None else torch.ops.aten.threshold_backward(grad, z, 0)
         dh, *expand_grads = folded_bn.gradients(ctx.fold, dz, h, True)
         own = torch.ops.pepnet.bn_relu_grad_moments(dh, y, a, c, mu)  # [2, H]: S, T of this process
-        s, t = _whole_batch(own, ctx.fold.sync)
+        s, t = sync_batchnorm.total(own, ctx.fold.sync)
         k = -ctx.scale * ctx.invstd**2 * t / ctx.count
         b = -ctx.scale * s / ctx.count
         dy = torch.ops.pepnet.bn_relu_backward(dh, y, a, c, mu, k.to(a.dtype), b.to(a.dtype))

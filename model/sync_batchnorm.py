@@ -125,6 +125,11 @@ def gather(t: torch.Tensor) -> torch.Tensor:
     return torch.stack(parts)
 
 
+def total(t: torch.Tensor, sync: bool) -> torch.Tensor:
+    """`t` summed over the processes where `sync` (the whole batch's sums), this process's otherwise."""
+    return gather(t).sum(0) if sync else t
+
+
 class SyncBatchNorm(_BatchNorm):
     """A BatchNorm (1d, 2d, ...) whose training statistics are the whole data-parallel batch's; a
     plain BatchNorm outside a process group of several, and always in evaluation."""
