@@ -16,8 +16,10 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <initializer_list>
 #include <tuple>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -50,6 +52,27 @@ std::vector<double> chunked_sum(int64_t n, int64_t width, F fn) {
     for (int64_t j = 0; j < width; ++j) total[j] += partial[c * width + j];
   return total;
 }
+
+// f(width) with the network's channel counts as compile-time constants (3 for the points, 8 to
+// 256 for the layers), 0 for any other: with the width known, the loops over a row have fixed
+// lengths, vectorise whole and keep a row's sums in registers. Without it they ran at a quarter of
+// memory speed on 8 to 32 channels, the loop's own cost per row dominating.
+template <typename F>
+void with_width(int64_t n, F f) {
+  switch (n) {
+    case 3: return f(std::integral_constant<int64_t, 3>{});
+    case 8: return f(std::integral_constant<int64_t, 8>{});
+    case 16: return f(std::integral_constant<int64_t, 16>{});
+    case 32: return f(std::integral_constant<int64_t, 32>{});
+    case 64: return f(std::integral_constant<int64_t, 64>{});
+    case 128: return f(std::integral_constant<int64_t, 128>{});
+    case 256: return f(std::integral_constant<int64_t, 256>{});
+    default: return f(std::integral_constant<int64_t, 0>{});
+  }
+}
+
+
+constexpr int64_t kBlock = 64;  // rows whose sums add up in the rows' precision before double
 
 // ---- grouping: x[b, s, k] = (alpha * (f[n_k] - f[c_s]) / (std_b + eps) + beta, f[c_s]) ----------
 
@@ -248,23 +271,33 @@ Tensor bn_moments(const Tensor& y) {
   const int64_t M = y.size(0), H = y.size(1);
   Tensor out = at::empty({2, H}, y.options().dtype(at::kDouble));
   AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_moments", [&] {
-    const scalar_t* ys = y.data_ptr<scalar_t>();
-    const auto sums = chunked_sum(M, 2 * H, [&](int64_t i0, int64_t i1, double* acc) {
-      for (int64_t i = i0; i < i1; ++i) {
-        const scalar_t* yi = ys + i * H;
-        for (int64_t j = 0; j < H; ++j) {
-          const double v = double(yi[j]);
-          acc[j] += v;
-          acc[H + j] += v * v;
+    using T = scalar_t;
+    const T* ys = y.data_ptr<T>();
+    with_width(H, [&](auto width) {
+      constexpr int64_t N = decltype(width)::value;
+      const int64_t W = N > 0 ? N : H;
+      const auto sums = chunked_sum(M, 2 * W, [&](int64_t i0, int64_t i1, double* acc) {
+        // a block's sums and sums of squares: on the stack for a fixed width, to live in registers
+        T fixed[N > 0 ? 2 * N : 1];
+        std::vector<T> heap(N > 0 ? 0 : 2 * W);
+        T* part = N > 0 ? fixed : heap.data();
+        for (int64_t b0 = i0; b0 < i1; b0 += kBlock) {
+          std::fill(part, part + 2 * W, T(0));
+          for (int64_t i = b0; i < std::min(i1, b0 + kBlock); ++i)
+            _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
+              const T v = ys[i * W + j];
+              part[j] += v;
+              part[W + j] += v * v;
+            }
+          for (int64_t j = 0; j < 2 * W; ++j) acc[j] += double(part[j]);
         }
-      }
+      });
+      std::copy(sums.begin(), sums.end(), out.data_ptr<double>());
     });
-    std::copy(sums.begin(), sums.end(), out.data_ptr<double>());
   });
   return out;
 }
 
-// -> relu(scale y + shift) [M, H]
 // y [M, H] and the per-channel parameters of the BatchNorm loops
 void check_bn(const Tensor& y, const Tensor& grad, std::initializer_list<std::pair<const char*, const Tensor*>> params) {
   check(y, "y", 2);
@@ -275,27 +308,33 @@ void check_bn(const Tensor& y, const Tensor& grad, std::initializer_list<std::pa
   for (const auto& [name, t] : params) check_vector(*t, name, y.size(1), y);
 }
 
+// -> relu(scale y + shift) [M, H]
 Tensor bn_relu(const Tensor& y, const Tensor& scale, const Tensor& shift) {
   check_bn(y, Tensor(), {{"scale", &scale}, {"shift", &shift}});
   const int64_t M = y.size(0), H = y.size(1);
   Tensor h = at::empty_like(y);
   AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_relu", [&] {
-    const scalar_t* ys = y.data_ptr<scalar_t>();
-    const scalar_t* a = scale.data_ptr<scalar_t>();
-    const scalar_t* c = shift.data_ptr<scalar_t>();
-    scalar_t* hs = h.data_ptr<scalar_t>();
-    at::parallel_for(0, M, 2048, [&](int64_t i0, int64_t i1) {
-      for (int64_t i = i0; i < i1; ++i)
-        for (int64_t j = 0; j < H; ++j) hs[i * H + j] = std::max(ys[i * H + j] * a[j] + c[j], scalar_t(0));
+    using T = scalar_t;
+    const T* ys = y.data_ptr<T>();
+    const T* a = scale.data_ptr<T>();
+    const T* c = shift.data_ptr<T>();
+    T* hs = h.data_ptr<T>();
+    with_width(H, [&](auto width) {
+      constexpr int64_t N = decltype(width)::value;
+      const int64_t W = N > 0 ? N : H;
+      at::parallel_for(0, M, 2048, [&](int64_t i0, int64_t i1) {
+        for (int64_t i = i0; i < i1; ++i)
+          _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) hs[i * W + j] = std::max(ys[i * W + j] * a[j] + c[j], T(0));
+      });
     });
   });
   return h;
 }
 
-// dz = dh where a y + c > 0 (ReLU's mask, from its input), 0 elsewhere: one row of H
+// dz = dh where a y + c > 0 (ReLU's mask, from its input), 0 elsewhere
 template <typename T>
-inline void relu_grad(const T* y, const T* dh, const T* a, const T* c, T* dz, int64_t H) {
-  for (int64_t j = 0; j < H; ++j) dz[j] = y[j] * a[j] + c[j] > T(0) ? dh[j] : T(0);
+inline T relu_grad(T y, T dh, T a, T c) {
+  return y * a + c > T(0) ? dh : T(0);
 }
 
 // dh [M, H] the gradient at h -> [2, H] float64: sum(dz) and sum(dz (y - mean)), with dz = dh where
@@ -306,24 +345,32 @@ Tensor bn_relu_grad_moments(const Tensor& dh, const Tensor& y, const Tensor& sca
   const int64_t M = y.size(0), H = y.size(1);
   Tensor out = at::empty({2, H}, y.options().dtype(at::kDouble));
   AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_relu_grad_moments", [&] {
-    const scalar_t* ys = y.data_ptr<scalar_t>();
-    const scalar_t* ds = dh.data_ptr<scalar_t>();
-    const scalar_t* a = scale.data_ptr<scalar_t>();
-    const scalar_t* c = shift.data_ptr<scalar_t>();
-    const scalar_t* mu = mean.data_ptr<scalar_t>();
-    const auto sums = chunked_sum(M, 2 * H, [&](int64_t i0, int64_t i1, double* acc) {
-      std::vector<scalar_t> dz(H);
-      for (int64_t i = i0; i < i1; ++i) {
-        const scalar_t* yi = ys + i * H;
-        const scalar_t* di = ds + i * H;
-        relu_grad(yi, di, a, c, dz.data(), H);
-        for (int64_t j = 0; j < H; ++j) {
-          acc[j] += double(dz[j]);
-          acc[H + j] += double(dz[j] * (yi[j] - mu[j]));
+    using T = scalar_t;
+    const T* ys = y.data_ptr<T>();
+    const T* ds = dh.data_ptr<T>();
+    const T* a = scale.data_ptr<T>();
+    const T* c = shift.data_ptr<T>();
+    const T* mu = mean.data_ptr<T>();
+    with_width(H, [&](auto width) {
+      constexpr int64_t N = decltype(width)::value;
+      const int64_t W = N > 0 ? N : H;
+      const auto sums = chunked_sum(M, 2 * W, [&](int64_t i0, int64_t i1, double* acc) {
+        T fixed[N > 0 ? 2 * N : 1];  // as in bn_moments
+        std::vector<T> heap(N > 0 ? 0 : 2 * W);
+        T* part = N > 0 ? fixed : heap.data();
+        for (int64_t b0 = i0; b0 < i1; b0 += kBlock) {
+          std::fill(part, part + 2 * W, T(0));
+          for (int64_t i = b0; i < std::min(i1, b0 + kBlock); ++i)
+            _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
+              const T yv = ys[i * W + j], dz = relu_grad(yv, ds[i * W + j], a[j], c[j]);
+              part[j] += dz;
+              part[W + j] += dz * (yv - mu[j]);
+            }
+          for (int64_t j = 0; j < 2 * W; ++j) acc[j] += double(part[j]);
         }
-      }
+      });
+      std::copy(sums.begin(), sums.end(), out.data_ptr<double>());
     });
-    std::copy(sums.begin(), sums.end(), out.data_ptr<double>());
   });
   return out;
 }
@@ -336,22 +383,25 @@ Tensor bn_relu_backward(const Tensor& dh, const Tensor& y, const Tensor& scale, 
   const int64_t M = y.size(0), H = y.size(1);
   Tensor dy = at::empty_like(y);
   AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_relu_backward", [&] {
-    const scalar_t* ys = y.data_ptr<scalar_t>();
-    const scalar_t* ds = dh.data_ptr<scalar_t>();
-    const scalar_t* a = scale.data_ptr<scalar_t>();
-    const scalar_t* c = shift.data_ptr<scalar_t>();
-    const scalar_t* mu = mean.data_ptr<scalar_t>();
-    const scalar_t* ks = k.data_ptr<scalar_t>();
-    const scalar_t* bs = b.data_ptr<scalar_t>();
-    scalar_t* out = dy.data_ptr<scalar_t>();
-    at::parallel_for(0, M, 2048, [&](int64_t i0, int64_t i1) {
-      std::vector<scalar_t> dz(H);
-      for (int64_t i = i0; i < i1; ++i) {
-        const scalar_t* yi = ys + i * H;
-        const scalar_t* di = ds + i * H;
-        relu_grad(yi, di, a, c, dz.data(), H);
-        for (int64_t j = 0; j < H; ++j) out[i * H + j] = a[j] * dz[j] + ks[j] * (yi[j] - mu[j]) + bs[j];
-      }
+    using T = scalar_t;
+    const T* ys = y.data_ptr<T>();
+    const T* ds = dh.data_ptr<T>();
+    const T* a = scale.data_ptr<T>();
+    const T* c = shift.data_ptr<T>();
+    const T* mu = mean.data_ptr<T>();
+    const T* ks = k.data_ptr<T>();
+    const T* bs = b.data_ptr<T>();
+    T* out = dy.data_ptr<T>();
+    with_width(H, [&](auto width) {
+      constexpr int64_t N = decltype(width)::value;
+      const int64_t W = N > 0 ? N : H;
+      at::parallel_for(0, M, 2048, [&](int64_t i0, int64_t i1) {
+        for (int64_t i = i0; i < i1; ++i)
+          _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
+            const T yv = ys[i * W + j];
+            out[i * W + j] = a[j] * relu_grad(yv, ds[i * W + j], a[j], c[j]) + ks[j] * (yv - mu[j]) + bs[j];
+          }
+      });
     });
   });
   return dy;
@@ -364,6 +414,44 @@ Tensor bn_relu_backward(const Tensor& dh, const Tensor& y, const Tensor& scale, 
 template <bool RELU, typename T>
 inline T value(T v) {
   return RELU ? std::max(v, T(0)) : v;
+}
+
+// 8 floats or 4 doubles (gcc ignores the vector attribute on a dependent type: one typedef each)
+template <typename T>
+struct VecOf;
+template <>
+struct VecOf<float> {
+  typedef float type __attribute__((vector_size(32)));
+};
+template <>
+struct VecOf<double> {
+  typedef double type __attribute__((vector_size(32)));
+};
+
+// relu?(x) . w over n numbers, n = N where N > 0. In explicit vectors where N is whole vectors: the
+// compiler, given a fixed-length loop, vectorised across a group's rows instead, with gathers.
+template <bool RELU, int64_t N, typename T>
+inline T dot(const T* x, const T* w, int64_t n) {
+  using V = typename VecOf<T>::type;
+  constexpr int64_t L = sizeof(V) / sizeof(T);
+  if constexpr (N > 0 && N % L == 0) {
+    V acc = {};
+    for (int64_t k = 0; k < N; k += L) {
+      V xv, wv;
+      std::memcpy(&xv, x + k, sizeof xv);
+      std::memcpy(&wv, w + k, sizeof wv);
+      if constexpr (RELU) xv = xv > T(0) ? xv : V{};
+      acc += xv * wv;
+    }
+    T total = 0;
+    for (int64_t l = 0; l < L; ++l) total += acc[l];
+    return total;
+  } else {
+    T total = 0;
+    _Pragma("omp simd reduction(+ : total)")
+    for (int64_t j = 0; j < n; ++j) total += value<RELU>(x[j]) * w[j];
+    return total;
+  }
 }
 
 // f.template operator()<RELU>() with the flag as a constant, so that each loop vectorises
@@ -381,34 +469,42 @@ std::vector<Tensor> attention_pool_forward(const Tensor& x, const Tensor& w, con
   check_vector(bias, "bias", 1, x);
   Tensor pooled = at::empty({G, D}, x.options()), weights = at::empty({G, L}, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "attention_pool_forward", [&] {
-    const scalar_t* xs = x.data_ptr<scalar_t>();
-    const scalar_t* ws = w.data_ptr<scalar_t>();
-    const scalar_t b = bias.data_ptr<scalar_t>()[0];
-    scalar_t* ps = pooled.data_ptr<scalar_t>();
-    scalar_t* as = weights.data_ptr<scalar_t>();
+    using T = scalar_t;
+    const T* xs = x.data_ptr<T>();
+    const T* ws = w.data_ptr<T>();
+    const T b = bias.data_ptr<T>()[0];
+    T* ps = pooled.data_ptr<T>();
+    T* as = weights.data_ptr<T>();
     with_relu(relu, [&](auto flag) {
+    with_width(D, [&](auto width) {
     constexpr bool RELU = decltype(flag)::value;
+    constexpr int64_t N = decltype(width)::value;
+    const int64_t W = N > 0 ? N : D;
     at::parallel_for(0, G, 64, [&](int64_t g0, int64_t g1) {
+      T fixed[N > 0 ? N : 1];
+      std::vector<T> heap(N > 0 ? 0 : W);
+      T* sum = N > 0 ? fixed : heap.data();
       for (int64_t g = g0; g < g1; ++g) {
-        const scalar_t* xg = xs + g * L * D;
-        scalar_t* ag = as + g * L;
-        scalar_t top = -INFINITY;
+        const T* xg = xs + g * L * W;
+        T* ag = as + g * L;
+        T top = -INFINITY;
         for (int64_t l = 0; l < L; ++l) {
-          scalar_t score = b;
-          _Pragma("omp simd reduction(+ : score)")
-          for (int64_t j = 0; j < D; ++j) score += value<RELU>(xg[l * D + j]) * ws[j];
+          const T score = b + dot<RELU, N>(xg + l * W, ws, W);
           ag[l] = score;
           top = std::max(top, score);
         }
-        scalar_t total = 0;
+        T total = 0;
         for (int64_t l = 0; l < L; ++l) total += (ag[l] = std::exp(ag[l] - top));
-        scalar_t* pg = ps + g * D;
-        for (int64_t j = 0; j < D; ++j) pg[j] = 0;
+        // the weighted sum in `sum` (registers for a fixed width), not in the output: a sum in memory
+        // waits on its own store every row
+        _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) sum[j] = 0;
         for (int64_t l = 0; l < L; ++l) {
-          const scalar_t al = (ag[l] /= total);
-          for (int64_t j = 0; j < D; ++j) pg[j] += al * value<RELU>(xg[l * D + j]);
+          const T al = (ag[l] /= total);
+          _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) sum[j] += al * value<RELU>(xg[l * W + j]);
         }
+        std::copy(sum, sum + W, ps + g * W);
       }
+    });
     });
     });
   });
@@ -431,50 +527,61 @@ std::vector<Tensor> attention_pool_backward(const Tensor& dpooled, const Tensor&
   }
   Tensor dx = at::empty_like(x), dw = at::empty_like(w), db = at::empty({1}, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "attention_pool_backward", [&] {
-    const scalar_t* xs = x.data_ptr<scalar_t>();
-    const scalar_t* ws = w.data_ptr<scalar_t>();
-    const scalar_t* as = weights.data_ptr<scalar_t>();
-    const scalar_t* ps = pooled.data_ptr<scalar_t>();
-    const scalar_t* dps = dpooled.data_ptr<scalar_t>();
-    const scalar_t* das = dweights.data_ptr<scalar_t>();
-    scalar_t* dxs = dx.data_ptr<scalar_t>();
+    using T = scalar_t;
+    const T* xs = x.data_ptr<T>();
+    const T* ws = w.data_ptr<T>();
+    const T* as = weights.data_ptr<T>();
+    const T* ps = pooled.data_ptr<T>();
+    const T* dps = dpooled.data_ptr<T>();
+    const T* das = dweights.data_ptr<T>();
+    T* dxs = dx.data_ptr<T>();
     // the score's gradient q = a (v . dp - pooled . dp + da - sum(a da)) gives dw = sum(q v), db = sum(q)
     std::vector<double> sums;
     with_relu(relu, [&](auto flag) {
+    with_width(D, [&](auto width) {
     constexpr bool RELU = decltype(flag)::value;
-    sums = chunked_sum(G, D + 1, [&](int64_t g0, int64_t g1, double* acc) {
-      std::vector<scalar_t> q(L), grad(D);
+    constexpr int64_t N = decltype(width)::value;
+    const int64_t W = N > 0 ? N : D;
+    sums = chunked_sum(G, W + 1, [&](int64_t g0, int64_t g1, double* acc) {
+      std::vector<T> q(L);
+      // a group's sum(q v), and a row's gradient before the mask: on the stack for a fixed width
+      T fixed[N > 0 ? 2 * N : 1];
+      std::vector<T> heap(N > 0 ? 0 : 2 * W);
+      T* part = N > 0 ? fixed : heap.data();
+      T* grad = part + W;
       for (int64_t g = g0; g < g1; ++g) {
-        const scalar_t* xg = xs + g * L * D;
-        const scalar_t* ag = as + g * L;
-        const scalar_t* dpg = dps + g * D;
-        const scalar_t* dag = das + g * L;
-        scalar_t base = 0;
+        const T* xg = xs + g * L * W;
+        const T* ag = as + g * L;
+        const T* dpg = dps + g * W;
+        const T* dag = das + g * L;
+        T base = 0;
         _Pragma("omp simd reduction(+ : base)")
-        for (int64_t j = 0; j < D; ++j) base += ps[g * D + j] * dpg[j];
+        for (int64_t j = 0; j < W; ++j) base += ps[g * W + j] * dpg[j];
         for (int64_t l = 0; l < L; ++l) base += ag[l] * dag[l];
+        T qsum = 0;
         for (int64_t l = 0; l < L; ++l) {
-          scalar_t r = dag[l];
-          _Pragma("omp simd reduction(+ : r)")
-          for (int64_t j = 0; j < D; ++j) r += value<RELU>(xg[l * D + j]) * dpg[j];
-          q[l] = ag[l] * (r - base);
-          acc[D] += double(q[l]);
+          q[l] = ag[l] * (dag[l] + dot<RELU, N>(xg + l * W, dpg, W) - base);
+          qsum += q[l];
         }
+        acc[W] += double(qsum);
+        _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) part[j] = 0;
         for (int64_t l = 0; l < L; ++l) {
-          const scalar_t al = ag[l], ql = q[l];
-          const scalar_t* xl = xg + l * D;
-          scalar_t* dxl = dxs + (g * L + l) * D;
+          const T al = ag[l], ql = q[l];
+          const T* xl = xg + l * W;
+          T* dxl = dxs + (g * L + l) * W;
           // the mask in a loop of its own: fused with the products, gcc 12's loop ran 9x slower
-          for (int64_t j = 0; j < D; ++j) grad[j] = al * dpg[j] + ql * ws[j];
-          for (int64_t j = 0; j < D; ++j) dxl[j] = !RELU || xl[j] > scalar_t(0) ? grad[j] : scalar_t(0);
-          for (int64_t j = 0; j < D; ++j) acc[j] += double(ql * value<RELU>(xl[j]));
+          _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) grad[j] = al * dpg[j] + ql * ws[j];
+          _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) dxl[j] = !RELU || xl[j] > T(0) ? grad[j] : T(0);
+          _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) part[j] += ql * value<RELU>(xl[j]);
         }
+        for (int64_t j = 0; j < W; ++j) acc[j] += double(part[j]);
       }
     });
     });
-    scalar_t* dws = dw.data_ptr<scalar_t>();
-    for (int64_t j = 0; j < D; ++j) dws[j] = scalar_t(sums[j]);
-    db.data_ptr<scalar_t>()[0] = scalar_t(sums[D]);
+    });
+    T* dws = dw.data_ptr<T>();
+    for (int64_t j = 0; j < D; ++j) dws[j] = T(sums[j]);
+    db.data_ptr<T>()[0] = T(sums[D]);
   });
   return {dx, dw, db};
 }
