@@ -116,26 +116,33 @@ std::vector<Tensor> group_affine_forward(const Tensor& feats, const Tensor& nbr,
   Tensor x = at::empty({feats.size(0), nbr.size(1), nbr.size(2), 2 * feats.size(2)}, feats.options());
   Tensor stats = at::empty({feats.size(0), 2}, feats.options());
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "group_affine_forward", [&] {
-    const auto g = groups<scalar_t>(feats, nbr, ctr);
-    const int64_t B = g.B, S = g.S, K = g.K, C = g.C;
-    const scalar_t* a = alpha.data_ptr<scalar_t>();
-    const scalar_t* be = beta.data_ptr<scalar_t>();
-    scalar_t* out = x.data_ptr<scalar_t>();
-    scalar_t* st = stats.data_ptr<scalar_t>();
-    const double n = double(S * K * C);
+    using T = scalar_t;
+    const auto g = groups<T>(feats, nbr, ctr);
+    const int64_t B = g.B, S = g.S, K = g.K;
+    const T* a = alpha.data_ptr<T>();
+    const T* be = beta.data_ptr<T>();
+    T* out = x.data_ptr<T>();
+    T* st = stats.data_ptr<T>();
     std::vector<double> scale(B);
+    with_width(g.C, [&](auto width) {
+    constexpr int64_t N = decltype(width)::value;
+    const int64_t C = N > 0 ? N : g.C;
+    const auto row = [&](int64_t b, int64_t i) { return g.f + (b * g.N + i) * C; };
+    const double n = double(S * K * C);
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
-      std::vector<scalar_t> gs(C), gq(C);  // a group's sums per channel, in its own precision
+      T fixed[N > 0 ? 2 * N : 1];  // a group's sums per channel, in its own precision
+      std::vector<T> heap(N > 0 ? 0 : 2 * C);
+      T* gs = N > 0 ? fixed : heap.data();
+      T* gq = gs + C;
       for (int64_t b = b0; b < b1; ++b) {
         double sum = 0, squares = 0;  // the offsets' sum and sum of squares
         for (int64_t s = 0; s < S; ++s) {
-          const scalar_t* c = g.centre(b, s);
-          std::fill(gs.begin(), gs.end(), scalar_t(0));
-          std::fill(gq.begin(), gq.end(), scalar_t(0));
+          const T* c = row(b, g.ctr[b * S + s]);
+          _Pragma("omp simd") for (int64_t j = 0; j < 2 * C; ++j) gs[j] = 0;
           for (int64_t k = 0; k < K; ++k) {
-            const scalar_t* p = g.neighbour(b, s, k);
-            for (int64_t j = 0; j < C; ++j) {
-              const scalar_t o = p[j] - c[j];
+            const T* p = row(b, g.nbr[(b * S + s) * K + k]);
+            _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) {
+              const T o = p[j] - c[j];
               gs[j] += o;
               gq[j] += o * o;
             }
@@ -146,24 +153,27 @@ std::vector<Tensor> group_affine_forward(const Tensor& feats, const Tensor& nbr,
           }
         }
         const double std = std::sqrt(std::max(0.0, (squares - sum * sum / n) / (n - 1)));
-        st[2 * b] = scalar_t(sum / n);
-        st[2 * b + 1] = scalar_t(std);
+        st[2 * b] = T(sum / n);
+        st[2 * b + 1] = T(std);
         scale[b] = 1.0 / (std + eps);
       }
     });
     at::parallel_for(0, B * S, 16, [&](int64_t i0, int64_t i1) {
-      std::vector<scalar_t> w(C);
+      T fixed[N > 0 ? N : 1];
+      std::vector<T> heap(N > 0 ? 0 : C);
+      T* w = N > 0 ? fixed : heap.data();
       for (int64_t i = i0; i < i1; ++i) {
         const int64_t b = i / S, s = i % S;
-        for (int64_t j = 0; j < C; ++j) w[j] = scalar_t(a[j] * scale[b]);  // alpha / (std + eps)
-        const scalar_t* c = g.centre(b, s);
+        for (int64_t j = 0; j < C; ++j) w[j] = T(a[j] * scale[b]);  // alpha / (std + eps)
+        const T* c = row(b, g.ctr[b * S + s]);
         for (int64_t k = 0; k < K; ++k) {
-          const scalar_t* p = g.neighbour(b, s, k);
-          scalar_t* o = out + ((i * K) + k) * 2 * C;
-          for (int64_t j = 0; j < C; ++j) o[j] = (p[j] - c[j]) * w[j] + be[j];
-          for (int64_t j = 0; j < C; ++j) o[C + j] = c[j];
+          const T* p = row(b, g.nbr[(b * S + s) * K + k]);
+          T* o = out + ((i * K) + k) * 2 * C;
+          _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) o[j] = (p[j] - c[j]) * w[j] + be[j];
+          _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) o[C + j] = c[j];
         }
       }
+    });
     });
   });
   return {x, stats};
@@ -182,29 +192,36 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
   Tensor dfeats = at::zeros_like(feats);
   Tensor dalpha = at::empty_like(alpha), dbeta = at::empty_like(alpha);
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "group_affine_backward", [&] {
-    const auto g = groups<scalar_t>(feats, nbr, ctr);
-    const int64_t B = g.B, S = g.S, K = g.K, C = g.C;
-    const scalar_t* a = alpha.data_ptr<scalar_t>();
-    const scalar_t* st = stats.data_ptr<scalar_t>();
-    const scalar_t* d = dx.data_ptr<scalar_t>();
-    scalar_t* df = dfeats.data_ptr<scalar_t>();
-    const double n = double(S * K * C);
+    using T = scalar_t;
+    const auto g = groups<T>(feats, nbr, ctr);
+    const int64_t B = g.B, S = g.S, K = g.K;
+    const T* a = alpha.data_ptr<T>();
+    const T* st = stats.data_ptr<T>();
+    const T* d = dx.data_ptr<T>();
+    T* df = dfeats.data_ptr<T>();
     // per sample and channel: r = sum(dx_norm * offset), q = sum(dx_norm), where dx_norm is the
     // gradient at the normalised offsets (dx's first C channels)
-    std::vector<double> r(B * C, 0.0), q(B * C, 0.0), coef(B);
+    std::vector<double> r(B * g.C, 0.0), q(B * g.C, 0.0), coef(B);
+    with_width(g.C, [&](auto width) {
+    constexpr int64_t N = decltype(width)::value;
+    const int64_t C = N > 0 ? N : g.C;
+    const auto row = [&](int64_t b, int64_t i) { return g.f + (b * g.N + i) * C; };
+    const double n = double(S * K * C);
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
-      std::vector<scalar_t> gr(C), gq(C);  // a group's sums per channel, in its own precision
+      T fixed[N > 0 ? 2 * N : 1];  // a group's sums per channel, in its own precision
+      std::vector<T> heap(N > 0 ? 0 : 2 * C);
+      T* gr = N > 0 ? fixed : heap.data();
+      T* gq = gr + C;
       for (int64_t b = b0; b < b1; ++b) {
         double* rb = &r[b * C];
         double* qb = &q[b * C];
         for (int64_t s = 0; s < S; ++s) {
-          const scalar_t* c = g.centre(b, s);
-          std::fill(gr.begin(), gr.end(), scalar_t(0));
-          std::fill(gq.begin(), gq.end(), scalar_t(0));
+          const T* c = row(b, g.ctr[b * S + s]);
+          _Pragma("omp simd") for (int64_t j = 0; j < 2 * C; ++j) gr[j] = 0;
           for (int64_t k = 0; k < K; ++k) {
-            const scalar_t* p = g.neighbour(b, s, k);
-            const scalar_t* dk = d + (((b * S + s) * K) + k) * 2 * C;
-            for (int64_t j = 0; j < C; ++j) {
+            const T* p = row(b, g.nbr[(b * S + s) * K + k]);
+            const T* dk = d + (((b * S + s) * K) + k) * 2 * C;
+            _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) {
               gr[j] += dk[j] * (p[j] - c[j]);
               gq[j] += dk[j];
             }
@@ -222,41 +239,46 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
       }
     });
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
-      std::vector<scalar_t> w(C), dc(C);
+      T fixed[N > 0 ? 2 * N : 1];  // alpha / (std + eps), and the centroid's gradient
+      std::vector<T> heap(N > 0 ? 0 : 2 * C);
+      T* w = N > 0 ? fixed : heap.data();
+      T* dc = w + C;
       for (int64_t b = b0; b < b1; ++b) {
         const double scale = 1.0 / (double(st[2 * b + 1]) + eps);
-        for (int64_t j = 0; j < C; ++j) w[j] = scalar_t(a[j] * scale);
-        const scalar_t mean = st[2 * b], k1 = scalar_t(coef[b]);
-        scalar_t* dfb = df + b * g.N * C;
+        for (int64_t j = 0; j < C; ++j) w[j] = T(a[j] * scale);
+        const T mean = st[2 * b], k1 = T(coef[b]);
+        T* dfb = df + b * g.N * C;
         for (int64_t s = 0; s < S; ++s) {
-          const scalar_t* c = g.centre(b, s);
-          for (int64_t j = 0; j < C; ++j) dc[j] = 0;
+          const T* c = row(b, g.ctr[b * S + s]);
+          _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) dc[j] = 0;
           for (int64_t k = 0; k < K; ++k) {
             const int64_t i = g.nbr[(b * S + s) * K + k];
-            const scalar_t* p = g.row(b, i);
-            const scalar_t* dk = d + (((b * S + s) * K) + k) * 2 * C;
-            scalar_t* dp = dfb + i * C;
-            for (int64_t j = 0; j < C; ++j) {
-              const scalar_t doff = dk[j] * w[j] + k1 * (p[j] - c[j] - mean);
+            const T* p = row(b, i);
+            const T* dk = d + (((b * S + s) * K) + k) * 2 * C;
+            T* dp = dfb + i * C;
+            _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) {
+              const T doff = dk[j] * w[j] + k1 * (p[j] - c[j] - mean);
               dp[j] += doff;
               dc[j] += dk[C + j] - doff;
             }
           }
-          scalar_t* dcs = dfb + g.ctr[b * S + s] * C;
-          for (int64_t j = 0; j < C; ++j) dcs[j] += dc[j];
+          T* dcs = dfb + g.ctr[b * S + s] * C;
+          _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) dcs[j] += dc[j];
         }
       }
     });
-    scalar_t* da = dalpha.data_ptr<scalar_t>();
-    scalar_t* db = dbeta.data_ptr<scalar_t>();
+    });
+    const int64_t C = g.C;
+    T* da = dalpha.data_ptr<T>();
+    T* db = dbeta.data_ptr<T>();
     for (int64_t j = 0; j < C; ++j) {
       double sa = 0, sb = 0;
       for (int64_t b = 0; b < B; ++b) {
         sa += r[b * C + j] / (double(st[2 * b + 1]) + eps);
         sb += q[b * C + j];
       }
-      da[j] = scalar_t(sa);
-      db[j] = scalar_t(sb);
+      da[j] = T(sa);
+      db[j] = T(sb);
     }
   });
   return {dfeats, dalpha, dbeta};
