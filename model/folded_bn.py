@@ -37,7 +37,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from pepnet.model import sync_batchnorm, train_ops
+from pepnet.model import kernels, sync_batchnorm, train_ops
 
 
 @dataclass
@@ -65,7 +65,7 @@ def fold(
 ) -> _Fold:  # fmt: skip
     """x's moments (the whole batch's when `sync`), y's batch statistics from them, the folded weights."""
     rows, i = x.shape  # x [M, I]
-    sx, sxx = x.sum(0).double(), (x.t() @ x).double()  # [I], [I, I]
+    sx, sxx = kernels.relu_grad_sums(x)[1], (x.t() @ x).double()  # [I], [I, I]
     moments = sync_batchnorm.total(torch.cat([sx, sxx.flatten(), sx.new_tensor([rows])]), sync)
     count = moments[-1]
     mean_x = moments[:i] / count
@@ -84,11 +84,11 @@ def fold(
 
 
 def gradients(
-    f: _Fold, dz: torch.Tensor, x: torch.Tensor, input_grad: bool
+    f: _Fold, dz: torch.Tensor, s_own: torch.Tensor, x: torch.Tensor, input_grad: bool
 ) -> tuple[torch.Tensor | None, ...]:
-    """The gradients of x, W, b, gamma and beta from dz [M, O], the gradient at the BatchNorm's output."""
+    """The gradients of x, W, b, gamma and beta from dz [M, O], the gradient at the BatchNorm's output,
+    and its column sums s_own [O] in float64 (kernels.relu_grad_sums gives both)."""
     dtype = x.dtype
-    s_own = dz.sum(0).double()
     g = train_ops.weight_gradient(dz, x).double()  # dz^T x [O, I]
     t_own = ((g * f.w).sum(1) + f.centre * s_own) * f.invstd  # sum(dz xhat)
     s, t = sync_batchnorm.total(torch.cat([s_own, t_own]), f.sync).chunk(2)
@@ -121,8 +121,8 @@ class _LinearBN(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor, *_: Any):  # type: ignore[override]
         x, out = ctx.saved_tensors
-        dz = grad.contiguous() if out is None else torch.ops.aten.threshold_backward(grad, out, 0)
-        grad_x, *grads = gradients(ctx.fold, dz, x, ctx.needs_input_grad[0])
+        dz, s_own = kernels.relu_grad_sums(grad, out)
+        grad_x, *grads = gradients(ctx.fold, dz, s_own, x, ctx.needs_input_grad[0])
         return grad_x, dz if ctx.residual else None, None, None, None, *grads
 
 

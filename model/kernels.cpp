@@ -53,14 +53,15 @@ std::vector<double> chunked_sum(int64_t n, int64_t width, F fn) {
   return total;
 }
 
-// f(width) with the network's channel counts as compile-time constants (3 for the points, 8 to
-// 256 for the layers), 0 for any other: with the width known, the loops over a row have fixed
+// f(width) with the network's channel counts as compile-time constants (3 and 6 for the points and
+// their grouping, 8 to 256 for the layers), 0 for any other: with the width known, the loops over a row have fixed
 // lengths, vectorise whole and keep a row's sums in registers. Without it they ran at a quarter of
 // memory speed on 8 to 32 channels, the loop's own cost per row dominating.
 template <typename F>
 void with_width(int64_t n, F f) {
   switch (n) {
     case 3: return f(std::integral_constant<int64_t, 3>{});
+    case 6: return f(std::integral_constant<int64_t, 6>{});
     case 8: return f(std::integral_constant<int64_t, 8>{});
     case 16: return f(std::integral_constant<int64_t, 16>{});
     case 32: return f(std::integral_constant<int64_t, 32>{});
@@ -318,6 +319,56 @@ Tensor bn_moments(const Tensor& y) {
     });
   });
   return out;
+}
+
+// grad [M, C], out [M, C] or undefined -> dz [M, C], sums [C] float64: dz = grad where out > 0 and 0
+// elsewhere (the gradient through a ReLU whose output is `out`), or grad itself; sums = its column
+// sums (folded_bn's sum(x) and sum(dz), where torch's column sum ran at a tenth of memory speed)
+std::vector<Tensor> relu_grad_sums(const Tensor& grad, const c10::optional<Tensor>& out_opt) {
+  check(grad, "grad", 2);
+  const Tensor out = out_opt.has_value() ? *out_opt : Tensor();
+  if (out.defined()) {
+    check(out, "out", 2);
+    TORCH_CHECK(out.sizes() == grad.sizes() && out.scalar_type() == grad.scalar_type(),
+                "out: must be grad's shape ", grad.sizes(), " and dtype, got ", out.sizes());
+  }
+  const int64_t M = grad.size(0), H = grad.size(1);
+  Tensor dz = out.defined() ? at::empty_like(grad) : grad;
+  Tensor total = at::empty({H}, grad.options().dtype(at::kDouble));
+  AT_DISPATCH_FLOATING_TYPES(grad.scalar_type(), "relu_grad_sums", [&] {
+    using T = scalar_t;
+    const T* gs = grad.data_ptr<T>();
+    const T* os = out.defined() ? out.data_ptr<T>() : nullptr;
+    T* ds = dz.data_ptr<T>();
+    with_width(H, [&](auto width) {
+      constexpr int64_t N = decltype(width)::value;
+      const int64_t W = N > 0 ? N : H;
+      const auto sums = chunked_sum(M, W, [&](int64_t i0, int64_t i1, double* acc) {
+        T fixed[N > 0 ? N : 1];  // as in bn_moments
+        std::vector<T> heap(N > 0 ? 0 : W);
+        T* part = N > 0 ? fixed : heap.data();
+        for (int64_t b0 = i0; b0 < i1; b0 += kBlock) {
+          std::fill(part, part + W, T(0));
+          const int64_t b1 = std::min(i1, b0 + kBlock);
+          if (os == nullptr) {
+            for (int64_t i = b0; i < b1; ++i)
+              _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) part[j] += gs[i * W + j];
+          } else {
+            for (int64_t i = b0; i < b1; ++i)
+              _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
+                const T g = gs[i * W + j];  // read unconditionally: a load under the condition
+                const T v = os[i * W + j] > T(0) ? g : T(0);  // vectorises as a masked load, 10x slower
+                ds[i * W + j] = v;
+                part[j] += v;
+              }
+          }
+          for (int64_t j = 0; j < W; ++j) acc[j] += double(part[j]);
+        }
+      });
+      std::copy(sums.begin(), sums.end(), total.data_ptr<double>());
+    });
+  });
+  return {dz, total};
 }
 
 // y [M, H] and the per-channel parameters of the BatchNorm loops
@@ -614,6 +665,7 @@ TORCH_LIBRARY(pepnet, m) {
   m.def("group_affine_forward(Tensor feats, Tensor neighbours, Tensor centres, Tensor alpha, Tensor beta, float eps) -> Tensor[]");
   m.def("group_affine_backward(Tensor grad, Tensor feats, Tensor neighbours, Tensor centres, Tensor alpha, Tensor stats, float eps) -> Tensor[]");
   m.def("bn_moments(Tensor y) -> Tensor");
+  m.def("relu_grad_sums(Tensor grad, Tensor? out) -> Tensor[]");
   m.def("bn_relu(Tensor y, Tensor scale, Tensor shift) -> Tensor");
   m.def("bn_relu_grad_moments(Tensor grad, Tensor y, Tensor scale, Tensor shift, Tensor mean) -> Tensor");
   m.def("bn_relu_backward(Tensor grad, Tensor y, Tensor scale, Tensor shift, Tensor mean, Tensor k, Tensor b) -> Tensor");
@@ -625,6 +677,7 @@ TORCH_LIBRARY_IMPL(pepnet, CPU, m) {
   m.impl("group_affine_forward", group_affine_forward);
   m.impl("group_affine_backward", group_affine_backward);
   m.impl("bn_moments", bn_moments);
+  m.impl("relu_grad_sums", relu_grad_sums);
   m.impl("bn_relu", bn_relu);
   m.impl("bn_relu_grad_moments", bn_relu_grad_moments);
   m.impl("bn_relu_backward", bn_relu_backward);

@@ -1,5 +1,6 @@
 """The training step's per-group operations as fused CPU loops (model/kernels.cpp): building them,
-and grouping and pooling as autograd functions (model/residual_block.py uses the BatchNorm loops).
+and grouping and pooling as autograd functions (model/residual_block.py uses the BatchNorm loops,
+model/folded_bn.py the column sums).
 
 A stage groups its points (gather the K neighbours and the centroid, the
 geometric affine, the concatenation) and pools each group (a score per
@@ -68,6 +69,18 @@ def takes(*tensors: torch.Tensor) -> bool:
     return all(t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64) for t in tensors) and (
         available()
     )
+
+
+def relu_grad_sums(grad: torch.Tensor, out: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """grad [M, C] where out > 0 and 0 elsewhere (the gradient through a ReLU whose output is `out`),
+    or grad itself where `out` is None, and its column sums [C] in float64: one pass (model/folded_bn.py's
+    sums of x and of its gradients)."""
+    grad = grad.contiguous()
+    if takes(grad):
+        dz, sums = torch.ops.pepnet.relu_grad_sums(grad, out)
+        return dz, sums
+    dz = grad if out is None else torch.ops.aten.threshold_backward(grad, out, 0)
+    return dz, dz.sum(0).double()
 
 
 class _GroupAffine(torch.autograd.Function):

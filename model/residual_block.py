@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from pepnet.model import folded_bn, sync_batchnorm, train_ops
+from pepnet.model import folded_bn, kernels, sync_batchnorm, train_ops
 
 if TYPE_CHECKING:
     from pepnet.model.pepnet import ResidualBlock
@@ -65,8 +65,8 @@ class _ResidualBlock(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor, *_: Any):  # type: ignore[override]
         x, y, h, z, w1, a, c, mu = ctx.saved_tensors
-        dz = grad.contiguous() if z is None else torch.ops.aten.threshold_backward(grad, z, 0)
-        dh, *expand_grads = folded_bn.gradients(ctx.fold, dz, h, True)
+        dz, s_own = kernels.relu_grad_sums(grad, z)
+        dh, *expand_grads = folded_bn.gradients(ctx.fold, dz, s_own, h, True)
         own = torch.ops.pepnet.bn_relu_grad_moments(dh, y, a, c, mu)  # [2, H]: S, T of this process
         s, t = sync_batchnorm.total(own, ctx.fold.sync)
         k = -ctx.scale * ctx.invstd**2 * t / ctx.count
