@@ -25,7 +25,7 @@ to float64 rounding).
 
 from __future__ import annotations
 
-import threading
+import time
 from typing import Any
 
 import torch
@@ -76,20 +76,29 @@ class _BatchStatistics(torch.autograd.Function):
 
 
 class LocalExchange:
-    """Every process's statistics through shared memory and a barrier, for processes of one machine
-    started together (`pepnet train`'s own): made before they start, handed to each, installed there
-    with `use_local`. A gloo collective took 2-3 ms on 2 cores while both computed, 36 of them a
-    PEPNet-tiny step; this takes a barrier's wake-up. Two sets of slots in turns: a process writes a
-    set again only after every other passed the barrier of the call between, so had read it."""
+    """Every process's statistics through shared memory, for processes of one machine started together
+    (`pepnet train`'s own): made before they start, handed to each, installed there with `use_local`.
+    A gloo collective took 2-3 ms on 2 cores while both computed, 36 of them a PEPNet-tiny step.
+
+    Each process writes its numbers into its slot, then its count of calls into `done`, and waits
+    until every count has reached its own: spinning for up to SPIN_S, as the other process is
+    usually that close (a multiprocessing Barrier's wake-up took 75-130 us, about 4 ms a step),
+    then sleeping between looks. The count is written under a lock and the numbers read after
+    taking it, so that a process sees the others' numbers once it sees their counts, on any CPU's
+    memory order (an uncontended lock costs about a microsecond). Two sets of slots in turns: a
+    process writes a set again only after every other has counted the call between, so had read
+    it."""
 
     # numbers per process and call: 2C + 1 for a BatchNorm of C channels, I + I^2 + 1 for a folded
     # LinearBN of I inputs (model/folded_bn.py), I up to 256 in PEPNet
     SLOT = 1 << 17
     TIMEOUT_S = 300.0
+    SPIN_S = 0.002
 
     def __init__(self, world: int, context: Any):
         self.slots = torch.zeros(2, world, self.SLOT, dtype=torch.float64).share_memory_()
-        self.barrier = context.Barrier(world)
+        self.done = torch.zeros(world, dtype=torch.int64).share_memory_()
+        self.lock = context.Lock()
         self.calls = 0
 
     def gather(self, t: torch.Tensor, rank: int) -> torch.Tensor:
@@ -100,10 +109,18 @@ class LocalExchange:
         slots = self.slots[self.calls % 2]
         self.calls += 1
         slots[rank, :n] = t
-        try:
-            self.barrier.wait(self.TIMEOUT_S)
-        except threading.BrokenBarrierError:
-            raise RuntimeError("sync_batchnorm: another training process stopped") from None
+        done = self.done.numpy()
+        with self.lock:
+            done[rank] = self.calls
+        start = time.perf_counter()
+        while done.min() < self.calls:
+            waited = time.perf_counter() - start
+            if waited > self.TIMEOUT_S:
+                raise RuntimeError("sync_batchnorm: another training process stopped")
+            if waited > self.SPIN_S:
+                time.sleep(1e-4)
+        with self.lock:  # after every count's writer released it: their numbers are visible
+            pass
         return slots[:, :n].to(t.dtype, copy=True)
 
 

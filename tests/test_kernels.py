@@ -50,8 +50,10 @@ def outputs_and_grads(f, leaves: list[torch.Tensor]) -> list[torch.Tensor]:
     return [o.detach() for o in outs] + list(torch.autograd.grad(loss, leaves))
 
 
-def test_group_affine_is_the_plain_grouping_in_float64() -> None:
-    feats, centres, neighbours = groups(torch.float64)
+# the loops take the network's channel counts as constants (16) and any other at run time (5)
+@pytest.mark.parametrize("c", [5, 16])
+def test_group_affine_is_the_plain_grouping_in_float64(c: int) -> None:
+    feats, centres, neighbours = groups(torch.float64, c=c)
     feats.requires_grad_()
     affine = affine_module(feats.shape[-1], torch.float64)
     leaves = [feats, affine.alpha, affine.beta]
@@ -60,13 +62,14 @@ def test_group_affine_is_the_plain_grouping_in_float64() -> None:
         leaves,
     )
     plain = outputs_and_grads(lambda: affine(feats, centres, neighbours), leaves)
-    assert fused[0].shape == (3, 12, 8, 10)
+    assert fused[0].shape == (3, 12, 8, 2 * c)
     for mine, theirs in zip(fused, plain, strict=True):
         assert (mine - theirs).abs().max() <= 1e-12 * theirs.abs().max()
 
 
 def test_attention_pool_is_the_plain_pooling_in_float64() -> None:
-    for shape in [(3, 12, 8, 5), (2, 128, 64)]:  # a stage's groups, the temporal pooling's sequence
+    # a stage's groups (at a width taken at run time and at a constant one), the temporal pooling's
+    for shape in [(3, 12, 8, 5), (3, 12, 8, 16), (2, 128, 64)]:
         x = torch.randn(shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
         x.requires_grad_()
         pool = AttentionPool(shape[-1]).double().eval()
@@ -78,6 +81,19 @@ def test_attention_pool_is_the_plain_pooling_in_float64() -> None:
             assert mine.shape == theirs.shape
             # the score's bias has no gradient (a softmax ignores a common shift): 0 up to rounding
             assert (mine - theirs).abs().max() <= 1e-12 * theirs.abs().max().clamp_min(1)
+
+
+@pytest.mark.parametrize("c", [5, 16])
+def test_relu_grad_sums_is_the_masked_gradient_and_its_column_sums(c: int) -> None:
+    g = torch.Generator().manual_seed(0)
+    grad, out = (torch.randn(300, c, generator=g, dtype=torch.float64) for _ in range(2))
+    dz, sums = kernels.relu_grad_sums(grad, out)
+    assert torch.equal(dz, torch.where(out > 0, grad, 0.0))
+    assert (sums - dz.sum(0)).abs().max() <= 1e-12 * dz.abs().sum(0).max()
+    same, sums = kernels.relu_grad_sums(grad)  # no ReLU: the gradient itself, not a copy
+    assert same.data_ptr() == grad.data_ptr() and (sums - grad.sum(0)).abs().max() <= 1e-12 * grad.abs().sum()
+    with pytest.raises(RuntimeError, match=r"out: must be grad's shape \[300, 5\]"):
+        torch.ops.pepnet.relu_grad_sums(torch.randn(300, 5, dtype=torch.float64), out[:, :3].contiguous())
 
 
 def test_the_gradients_are_the_numerical_ones() -> None:

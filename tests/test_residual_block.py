@@ -50,7 +50,8 @@ def step(b: ResidualBlock, x: torch.Tensor, relu: bool, fused: bool) -> list[tor
 
 
 @pytest.mark.parametrize("relu", [True, False])
-@pytest.mark.parametrize(("rows", "width"), [(3000, 16), (500, 64)])
+# widths whose hidden layer the BatchNorm loops take as a constant (8, 32) and at run time (10)
+@pytest.mark.parametrize(("rows", "width"), [(3000, 16), (500, 64), (700, 20)])
 def test_the_fused_step_is_the_layers_step_in_float64(rows: int, width: int, relu: bool) -> None:
     b, x = block(width, torch.float64), features(rows, width, torch.float64)
     fused, plain = step(b, x, relu, fused=True), step(b, x, relu, fused=False)
