@@ -89,7 +89,6 @@ def _worker(rank: int, setup: str, variant: str, size: int, port: int, pipes, ex
     keeping freed memory (model/memory.py), and the default in DDP with BatchNorm's statistics
     gathered through shared memory."""
     import torch.distributed as dist
-    from torch.nn.parallel import DistributedDataParallel
 
     if setup != BASELINE:
         memory.keep_freed_memory()  # first, as `pepnet train` does
@@ -102,7 +101,7 @@ def _worker(rank: int, setup: str, variant: str, size: int, port: int, pipes, ex
         dist.init_process_group("gloo", rank=rank, world_size=PROCESSES)
         sync_batchnorm.use_local(exchange)
         part = slice(rank * size // PROCESSES, (rank + 1) * size // PROCESSES)
-        model = DistributedDataParallel(sync_batchnorm.convert(net))
+        model = sync_batchnorm.data_parallel(sync_batchnorm.convert(net))
         x, samples, target = x[part], [(c[part], n[part]) for c, n in samples], target[part]
     else:
         torch.set_num_threads(PROCESSES)

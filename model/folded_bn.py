@@ -61,11 +61,13 @@ class _Fold:
 
 def fold(
     x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
-    eps: float, sync: bool,
+    eps: float, sync: bool, sx: torch.Tensor | None = None,
 ) -> _Fold:  # fmt: skip
-    """x's moments (the whole batch's when `sync`), y's batch statistics from them, the folded weights."""
+    """x's moments (the whole batch's when `sync`), y's batch statistics from them, the folded weights;
+    sx: x's column sums in float64, where the layer that wrote x summed them already."""
     rows, i = x.shape  # x [M, I]
-    sx, sxx = kernels.relu_grad_sums(x)[1], (x.t() @ x).double()  # [I], [I, I]
+    sx = kernels.relu_grad_sums(x)[1] if sx is None else sx  # [I]
+    sxx = (x.t() @ x).double()  # [I, I]
     moments = sync_batchnorm.total(torch.cat([sx, sxx.flatten(), sx.new_tensor([rows])]), sync)
     count = moments[-1]
     mean_x = moments[:i] / count

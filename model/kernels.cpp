@@ -381,11 +381,13 @@ void check_bn(const Tensor& y, const Tensor& grad, std::initializer_list<std::pa
   for (const auto& [name, t] : params) check_vector(*t, name, y.size(1), y);
 }
 
-// -> relu(scale y + shift) [M, H]
-Tensor bn_relu(const Tensor& y, const Tensor& scale, const Tensor& shift) {
+// -> h = relu(scale y + shift) [M, H], and its column sums [H] in float64 (the next layer's fold
+// needs them: model/folded_bn.py)
+std::vector<Tensor> bn_relu(const Tensor& y, const Tensor& scale, const Tensor& shift) {
   check_bn(y, Tensor(), {{"scale", &scale}, {"shift", &shift}});
   const int64_t M = y.size(0), H = y.size(1);
   Tensor h = at::empty_like(y);
+  Tensor total = at::empty({H}, y.options().dtype(at::kDouble));
   AT_DISPATCH_FLOATING_TYPES(y.scalar_type(), "bn_relu", [&] {
     using T = scalar_t;
     const T* ys = y.data_ptr<T>();
@@ -395,13 +397,25 @@ Tensor bn_relu(const Tensor& y, const Tensor& scale, const Tensor& shift) {
     with_width(H, [&](auto width) {
       constexpr int64_t N = decltype(width)::value;
       const int64_t W = N > 0 ? N : H;
-      at::parallel_for(0, M, 2048, [&](int64_t i0, int64_t i1) {
-        for (int64_t i = i0; i < i1; ++i)
-          _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) hs[i * W + j] = std::max(ys[i * W + j] * a[j] + c[j], T(0));
+      const auto sums = chunked_sum(M, W, [&](int64_t i0, int64_t i1, double* acc) {
+        T fixed[N > 0 ? N : 1];  // as in bn_moments
+        std::vector<T> heap(N > 0 ? 0 : W);
+        T* part = N > 0 ? fixed : heap.data();
+        for (int64_t b0 = i0; b0 < i1; b0 += kBlock) {
+          std::fill(part, part + W, T(0));
+          for (int64_t i = b0; i < std::min(i1, b0 + kBlock); ++i)
+            _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
+              const T v = std::max(ys[i * W + j] * a[j] + c[j], T(0));
+              hs[i * W + j] = v;
+              part[j] += v;
+            }
+          for (int64_t j = 0; j < W; ++j) acc[j] += double(part[j]);
+        }
       });
+      std::copy(sums.begin(), sums.end(), total.data_ptr<double>());
     });
   });
-  return h;
+  return {h, total};
 }
 
 // dz = dh where a y + c > 0 (ReLU's mask, from its input), 0 elsewhere
@@ -666,7 +680,7 @@ TORCH_LIBRARY(pepnet, m) {
   m.def("group_affine_backward(Tensor grad, Tensor feats, Tensor neighbours, Tensor centres, Tensor alpha, Tensor stats, float eps) -> Tensor[]");
   m.def("bn_moments(Tensor y) -> Tensor");
   m.def("relu_grad_sums(Tensor grad, Tensor? out) -> Tensor[]");
-  m.def("bn_relu(Tensor y, Tensor scale, Tensor shift) -> Tensor");
+  m.def("bn_relu(Tensor y, Tensor scale, Tensor shift) -> Tensor[]");
   m.def("bn_relu_grad_moments(Tensor grad, Tensor y, Tensor scale, Tensor shift, Tensor mean) -> Tensor");
   m.def("bn_relu_backward(Tensor grad, Tensor y, Tensor scale, Tensor shift, Tensor mean, Tensor k, Tensor b) -> Tensor");
   m.def("attention_pool_forward(Tensor x, Tensor weight, Tensor bias, bool relu) -> Tensor[]");

@@ -52,8 +52,8 @@ class _ResidualBlock(torch.autograd.Function):
         scale = gamma1.double() * invstd
         shift = beta1.double() - mean * scale
         a, c, mu = scale.to(dtype), shift.to(dtype), mean.to(dtype)
-        h = torch.ops.pepnet.bn_relu(y, a, c)  # [M, H]
-        f = folded_bn.fold(h, w2, b2, gamma2, beta2, eps2, sync)
+        h, sums = torch.ops.pepnet.bn_relu(y, a, c)  # [M, H] and its column sums
+        f = folded_bn.fold(h, w2, b2, gamma2, beta2, eps2, sync, sums)
         z = train_ops.product(h, f.folded, f.shift, relu, x)  # [M, C]
         ctx.save_for_backward(x, y, h, z if relu else None, w1, a, c, mu)
         ctx.fold, ctx.count, ctx.rows = f, count, rows

@@ -31,6 +31,7 @@ from typing import Any
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 from torch.nn.modules.batchnorm import _BatchNorm
 
 
@@ -96,8 +97,10 @@ class LocalExchange:
     SPIN_S = 0.002
 
     def __init__(self, world: int, context: Any):
+        self.world = world
         self.slots = torch.zeros(2, world, self.SLOT, dtype=torch.float64).share_memory_()
-        self.done = torch.zeros(world, dtype=torch.int64).share_memory_()
+        self.done = torch.zeros(world, dtype=torch.int64).share_memory_()  # calls counted
+        self.sizes = torch.zeros(world, dtype=torch.int64).share_memory_()  # numbers in the last call
         self.lock = context.Lock()
         self.calls = 0
 
@@ -109,8 +112,9 @@ class LocalExchange:
         slots = self.slots[self.calls % 2]
         self.calls += 1
         slots[rank, :n] = t
-        done = self.done.numpy()
+        done, sizes = self.done.numpy(), self.sizes.numpy()
         with self.lock:
+            sizes[rank] = n
             done[rank] = self.calls
         start = time.perf_counter()
         while done.min() < self.calls:
@@ -120,8 +124,15 @@ class LocalExchange:
             if waited > self.SPIN_S:
                 time.sleep(1e-4)
         with self.lock:  # after every count's writer released it: their numbers are visible
-            pass
+            if (sizes != n).any():  # the processes' calls out of step: a statistic for a gradient
+                raise RuntimeError(f"sync_batchnorm: the processes exchanged {sizes.tolist()} numbers at once")
         return slots[:, :n].to(t.dtype, copy=True)
+
+    def mean(self, flat: torch.Tensor, rank: int) -> torch.Tensor:
+        """`flat` replaced by its mean over the processes, in parts of SLOT numbers."""
+        for part in flat.split(self.SLOT):
+            part.copy_(self.gather(part, rank).sum(0).div_(self.world))
+        return flat
 
 
 _local: LocalExchange | None = None
@@ -140,6 +151,23 @@ def gather(t: torch.Tensor) -> torch.Tensor:
     parts = [torch.empty_like(t) for _ in range(dist.get_world_size())]
     dist.all_gather(parts, t)  # faster than gloo's all_reduce
     return torch.stack(parts)
+
+
+def data_parallel(network: nn.Module, device_ids: list | None = None) -> DistributedDataParallel:
+    """`network` in DistributedDataParallel; where this process gathers through a LocalExchange, DDP
+    averages the gradients through it too (its communication hook): gloo's all-reduce of PEPNet-tiny's
+    gradients took about 6 ms a step on 2 cores."""
+    model = DistributedDataParallel(network, device_ids=device_ids)
+    if _local is not None:
+        model.register_comm_hook(_local, _mean_hook)
+    return model
+
+
+def _mean_hook(exchange, bucket):  # type: ignore[no-untyped-def]  # DDP rejects string annotations
+    """A DDP communication hook: the bucket of gradients (a dist.GradBucket) averaged through `exchange`."""
+    done: torch.futures.Future[torch.Tensor] = torch.futures.Future()
+    done.set_result(exchange.mean(bucket.buffer(), dist.get_rank()))
+    return done
 
 
 def total(t: torch.Tensor, sync: bool) -> torch.Tensor:

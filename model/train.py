@@ -47,7 +47,6 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
@@ -375,7 +374,7 @@ def set_up(cfg: TrainConfig, procs: Processes) -> Run:
         start, best, history = _resume(cfg.resume, network, optimiser, scheduler, stats)
     model: nn.Module = network
     if procs.world > 1:
-        model = DistributedDataParallel(
+        model = sync_batchnorm.data_parallel(
             network, device_ids=[procs.device] if procs.device.type == "cuda" else None
         )
     parts = [

@@ -13,7 +13,6 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 from support import random_windows
-from torch.nn.parallel import DistributedDataParallel
 
 from pepnet.model import sync_batchnorm, train_ops
 from pepnet.model.config import VARIANTS
@@ -66,7 +65,7 @@ def main(out: Path, exchange: sync_batchnorm.LocalExchange | None = None) -> Non
     x, samples, target = batch()
     part = slice(rank * WINDOWS // world, (rank + 1) * WINDOWS // world)
     net = sync_batchnorm.convert(network())
-    step(DistributedDataParallel(net), x[part], [(c[part], n[part]) for c, n in samples], target[part])
+    step(sync_batchnorm.data_parallel(net), x[part], [(c[part], n[part]) for c, n in samples], target[part])
     torch.save(saved(net), out / f"rank{rank}.pt")
     dist.destroy_process_group()
 

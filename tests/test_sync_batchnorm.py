@@ -76,3 +76,10 @@ def test_a_process_that_stops_gathering_is_an_error_not_a_hang():
         local.gather(torch.ones(3), rank=0)  # rank 1 never comes
     with pytest.raises(ValueError, match=f"at most {local.SLOT} numbers per exchange, got {local.SLOT + 1}"):
         local.gather(torch.ones(local.SLOT + 1), rank=0)
+
+
+def test_processes_whose_exchanges_fall_out_of_step_are_an_error() -> None:
+    local = sync_batchnorm.LocalExchange(2, mp.get_context("spawn"))
+    local.done[1], local.sizes[1] = 1, 5  # rank 1's first call gave 5 numbers
+    with pytest.raises(RuntimeError, match=r"exchanged \[3, 5\] numbers at once"):
+        local.gather(torch.ones(3), rank=0)
