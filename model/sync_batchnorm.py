@@ -86,9 +86,9 @@ class LocalExchange:
     usually that close (a multiprocessing Barrier's wake-up took 75-130 us, about 4 ms a step),
     then sleeping between looks. The count is written under a lock and the numbers read after
     taking it, so that a process sees the others' numbers once it sees their counts, on any CPU's
-    memory order (an uncontended lock costs about a microsecond). Two sets of slots in turns: a
-    process writes a set again only after every other has counted the call between, so had read
-    it."""
+    memory order (an uncontended lock costs about a microsecond). Two sets of slots, and of their
+    sizes (which each process checks agree), in turns: a process writes a set again only after
+    every other has counted the call between, so had read it."""
 
     # numbers per process and call: 2C + 1 for a BatchNorm of C channels, I + I^2 + 1 for a folded
     # LinearBN of I inputs (model/folded_bn.py), I up to 256 in PEPNet
@@ -100,7 +100,7 @@ class LocalExchange:
         self.world = world
         self.slots = torch.zeros(2, world, self.SLOT, dtype=torch.float64).share_memory_()
         self.done = torch.zeros(world, dtype=torch.int64).share_memory_()  # calls counted
-        self.sizes = torch.zeros(world, dtype=torch.int64).share_memory_()  # numbers in the last call
+        self.sizes = torch.zeros(2, world, dtype=torch.int64).share_memory_()  # numbers, per set
         self.lock = context.Lock()
         self.calls = 0
 
@@ -109,10 +109,10 @@ class LocalExchange:
         n = t.numel()
         if n > self.SLOT:
             raise ValueError(f"sync_batchnorm: at most {self.SLOT} numbers per exchange, got {n}")
-        slots = self.slots[self.calls % 2]
+        slots, sizes = self.slots[self.calls % 2], self.sizes[self.calls % 2].numpy()
         self.calls += 1
         slots[rank, :n] = t
-        done, sizes = self.done.numpy(), self.sizes.numpy()
+        done = self.done.numpy()
         with self.lock:
             sizes[rank] = n
             done[rank] = self.calls

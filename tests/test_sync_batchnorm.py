@@ -80,6 +80,6 @@ def test_a_process_that_stops_gathering_is_an_error_not_a_hang():
 
 def test_processes_whose_exchanges_fall_out_of_step_are_an_error() -> None:
     local = sync_batchnorm.LocalExchange(2, mp.get_context("spawn"))
-    local.done[1], local.sizes[1] = 1, 5  # rank 1's first call gave 5 numbers
+    local.done[1], local.sizes[0, 1] = 1, 5  # rank 1's first call gave 5 numbers
     with pytest.raises(RuntimeError, match=r"exchanged \[3, 5\] numbers at once"):
         local.gather(torch.ones(3), rank=0)
