@@ -54,9 +54,9 @@ std::vector<double> chunked_sum(int64_t n, int64_t width, F fn) {
 }
 
 // f(width) with the network's channel counts as compile-time constants (3 and 6 for the points and
-// their grouping, 8 to 256 for the layers), 0 for any other: with the width known, the loops over a row have fixed
-// lengths, vectorise whole and keep a row's sums in registers. Without it they ran at a quarter of
-// memory speed on 8 to 32 channels, the loop's own cost per row dominating.
+// their grouping, 8 to 256 for the layers), 0 for any other: with the width known, the loops over
+// a row have fixed lengths, vectorise whole and keep a row's sums in registers. Without it they
+// ran at a quarter of memory speed on 8 to 32 channels, the loop's own cost per row dominating.
 template <typename F>
 void with_width(int64_t n, F f) {
   switch (n) {
@@ -72,8 +72,32 @@ void with_width(int64_t n, F f) {
   }
 }
 
+// n numbers of scratch for a loop at width N (with_width): on the stack where N > 0, so that they
+// may live in registers, else on the heap
+template <typename T, int64_t N>
+struct Scratch {
+  T fixed[N > 0 ? N : 1];
+  std::vector<T> heap;
+  explicit Scratch(int64_t n) : heap(N > 0 ? 0 : n) {}
+  T* data() { return N > 0 ? fixed : heap.data(); }
+};
 
 constexpr int64_t kBlock = 64;  // rows whose sums add up in the rows' precision before double
+
+// Per-column sums over M rows in fixed chunks (chunked_sum), each block of kBlock rows summed in T
+// first: row(i, part) adds row i's `width` values to part (NS = width where it is a constant).
+template <typename T, int64_t NS, typename Row>
+std::vector<double> row_sums(int64_t M, int64_t width, Row row) {
+  return chunked_sum(M, width, [&](int64_t i0, int64_t i1, double* acc) {
+    Scratch<T, NS> scratch(width);
+    T* part = scratch.data();
+    for (int64_t b0 = i0; b0 < i1; b0 += kBlock) {
+      std::fill(part, part + width, T(0));
+      for (int64_t i = b0; i < std::min(i1, b0 + kBlock); ++i) row(i, part);
+      for (int64_t j = 0; j < width; ++j) acc[j] += double(part[j]);
+    }
+  });
+}
 
 // ---- grouping: x[b, s, k] = (alpha * (f[n_k] - f[c_s]) / (std_b + eps) + beta, f[c_s]) ----------
 
@@ -131,9 +155,9 @@ std::vector<Tensor> group_affine_forward(const Tensor& feats, const Tensor& nbr,
     const auto row = [&](int64_t b, int64_t i) { return g.f + (b * g.N + i) * C; };
     const double n = double(S * K * C);
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
-      T fixed[N > 0 ? 2 * N : 1];  // a group's sums per channel, in its own precision
-      std::vector<T> heap(N > 0 ? 0 : 2 * C);
-      T* gs = N > 0 ? fixed : heap.data();
+      constexpr int64_t NS = 2 * N;  // a group's sums per channel, in its own precision
+      Scratch<T, NS> scratch(2 * C);
+      T* gs = scratch.data();
       T* gq = gs + C;
       for (int64_t b = b0; b < b1; ++b) {
         double sum = 0, squares = 0;  // the offsets' sum and sum of squares
@@ -160,9 +184,9 @@ std::vector<Tensor> group_affine_forward(const Tensor& feats, const Tensor& nbr,
       }
     });
     at::parallel_for(0, B * S, 16, [&](int64_t i0, int64_t i1) {
-      T fixed[N > 0 ? N : 1];
-      std::vector<T> heap(N > 0 ? 0 : C);
-      T* w = N > 0 ? fixed : heap.data();
+      constexpr int64_t NS = N;
+      Scratch<T, NS> scratch(C);
+      T* w = scratch.data();
       for (int64_t i = i0; i < i1; ++i) {
         const int64_t b = i / S, s = i % S;
         for (int64_t j = 0; j < C; ++j) w[j] = T(a[j] * scale[b]);  // alpha / (std + eps)
@@ -209,9 +233,9 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
     const auto row = [&](int64_t b, int64_t i) { return g.f + (b * g.N + i) * C; };
     const double n = double(S * K * C);
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
-      T fixed[N > 0 ? 2 * N : 1];  // a group's sums per channel, in its own precision
-      std::vector<T> heap(N > 0 ? 0 : 2 * C);
-      T* gr = N > 0 ? fixed : heap.data();
+      constexpr int64_t NS = 2 * N;  // a group's sums per channel, in its own precision
+      Scratch<T, NS> scratch(2 * C);
+      T* gr = scratch.data();
       T* gq = gr + C;
       for (int64_t b = b0; b < b1; ++b) {
         double* rb = &r[b * C];
@@ -240,9 +264,9 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
       }
     });
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
-      T fixed[N > 0 ? 2 * N : 1];  // alpha / (std + eps), and the centroid's gradient
-      std::vector<T> heap(N > 0 ? 0 : 2 * C);
-      T* w = N > 0 ? fixed : heap.data();
+      constexpr int64_t NS = 2 * N;  // alpha / (std + eps), and the centroid's gradient
+      Scratch<T, NS> scratch(2 * C);
+      T* w = scratch.data();
       T* dc = w + C;
       for (int64_t b = b0; b < b1; ++b) {
         const double scale = 1.0 / (double(st[2 * b + 1]) + eps);
@@ -299,20 +323,12 @@ Tensor bn_moments(const Tensor& y) {
     with_width(H, [&](auto width) {
       constexpr int64_t N = decltype(width)::value;
       const int64_t W = N > 0 ? N : H;
-      const auto sums = chunked_sum(M, 2 * W, [&](int64_t i0, int64_t i1, double* acc) {
-        // a block's sums and sums of squares: on the stack for a fixed width, to live in registers
-        T fixed[N > 0 ? 2 * N : 1];
-        std::vector<T> heap(N > 0 ? 0 : 2 * W);
-        T* part = N > 0 ? fixed : heap.data();
-        for (int64_t b0 = i0; b0 < i1; b0 += kBlock) {
-          std::fill(part, part + 2 * W, T(0));
-          for (int64_t i = b0; i < std::min(i1, b0 + kBlock); ++i)
-            _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
-              const T v = ys[i * W + j];
-              part[j] += v;
-              part[W + j] += v * v;
-            }
-          for (int64_t j = 0; j < 2 * W; ++j) acc[j] += double(part[j]);
+      constexpr int64_t NS = 2 * N;  // each channel's sum and sum of squares
+      const auto sums = row_sums<T, NS>(M, 2 * W, [&](int64_t i, T* part) {
+        _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
+          const T v = ys[i * W + j];
+          part[j] += v;
+          part[W + j] += v * v;
         }
       });
       std::copy(sums.begin(), sums.end(), out.data_ptr<double>());
@@ -343,26 +359,16 @@ std::vector<Tensor> relu_grad_sums(const Tensor& grad, const c10::optional<Tenso
     with_width(H, [&](auto width) {
       constexpr int64_t N = decltype(width)::value;
       const int64_t W = N > 0 ? N : H;
-      const auto sums = chunked_sum(M, W, [&](int64_t i0, int64_t i1, double* acc) {
-        T fixed[N > 0 ? N : 1];  // as in bn_moments
-        std::vector<T> heap(N > 0 ? 0 : W);
-        T* part = N > 0 ? fixed : heap.data();
-        for (int64_t b0 = i0; b0 < i1; b0 += kBlock) {
-          std::fill(part, part + W, T(0));
-          const int64_t b1 = std::min(i1, b0 + kBlock);
-          if (os == nullptr) {
-            for (int64_t i = b0; i < b1; ++i)
-              _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) part[j] += gs[i * W + j];
-          } else {
-            for (int64_t i = b0; i < b1; ++i)
-              _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
-                const T g = gs[i * W + j];  // read unconditionally: a load under the condition
-                const T v = os[i * W + j] > T(0) ? g : T(0);  // vectorises as a masked load, 10x slower
-                ds[i * W + j] = v;
-                part[j] += v;
-              }
+      const auto sums = row_sums<T, N>(M, W, [&](int64_t i, T* part) {
+        if (os == nullptr) {
+          _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) part[j] += gs[i * W + j];
+        } else {
+          _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
+            const T g = gs[i * W + j];  // read unconditionally: a load under the condition
+            const T v = os[i * W + j] > T(0) ? g : T(0);  // vectorises as a masked load, 10x slower
+            ds[i * W + j] = v;
+            part[j] += v;
           }
-          for (int64_t j = 0; j < W; ++j) acc[j] += double(part[j]);
         }
       });
       std::copy(sums.begin(), sums.end(), total.data_ptr<double>());
@@ -397,19 +403,11 @@ std::vector<Tensor> bn_relu(const Tensor& y, const Tensor& scale, const Tensor& 
     with_width(H, [&](auto width) {
       constexpr int64_t N = decltype(width)::value;
       const int64_t W = N > 0 ? N : H;
-      const auto sums = chunked_sum(M, W, [&](int64_t i0, int64_t i1, double* acc) {
-        T fixed[N > 0 ? N : 1];  // as in bn_moments
-        std::vector<T> heap(N > 0 ? 0 : W);
-        T* part = N > 0 ? fixed : heap.data();
-        for (int64_t b0 = i0; b0 < i1; b0 += kBlock) {
-          std::fill(part, part + W, T(0));
-          for (int64_t i = b0; i < std::min(i1, b0 + kBlock); ++i)
-            _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
-              const T v = std::max(ys[i * W + j] * a[j] + c[j], T(0));
-              hs[i * W + j] = v;
-              part[j] += v;
-            }
-          for (int64_t j = 0; j < W; ++j) acc[j] += double(part[j]);
+      const auto sums = row_sums<T, N>(M, W, [&](int64_t i, T* part) {
+        _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
+          const T v = std::max(ys[i * W + j] * a[j] + c[j], T(0));
+          hs[i * W + j] = v;
+          part[j] += v;
         }
       });
       std::copy(sums.begin(), sums.end(), total.data_ptr<double>());
@@ -441,19 +439,12 @@ Tensor bn_relu_grad_moments(const Tensor& dh, const Tensor& y, const Tensor& sca
     with_width(H, [&](auto width) {
       constexpr int64_t N = decltype(width)::value;
       const int64_t W = N > 0 ? N : H;
-      const auto sums = chunked_sum(M, 2 * W, [&](int64_t i0, int64_t i1, double* acc) {
-        T fixed[N > 0 ? 2 * N : 1];  // as in bn_moments
-        std::vector<T> heap(N > 0 ? 0 : 2 * W);
-        T* part = N > 0 ? fixed : heap.data();
-        for (int64_t b0 = i0; b0 < i1; b0 += kBlock) {
-          std::fill(part, part + 2 * W, T(0));
-          for (int64_t i = b0; i < std::min(i1, b0 + kBlock); ++i)
-            _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
-              const T yv = ys[i * W + j], dz = relu_grad(yv, ds[i * W + j], a[j], c[j]);
-              part[j] += dz;
-              part[W + j] += dz * (yv - mu[j]);
-            }
-          for (int64_t j = 0; j < 2 * W; ++j) acc[j] += double(part[j]);
+      constexpr int64_t NS = 2 * N;
+      const auto sums = row_sums<T, NS>(M, 2 * W, [&](int64_t i, T* part) {
+        _Pragma("omp simd") for (int64_t j = 0; j < W; ++j) {
+          const T yv = ys[i * W + j], dz = relu_grad(yv, ds[i * W + j], a[j], c[j]);
+          part[j] += dz;
+          part[W + j] += dz * (yv - mu[j]);
         }
       });
       std::copy(sums.begin(), sums.end(), out.data_ptr<double>());
@@ -568,9 +559,9 @@ std::vector<Tensor> attention_pool_forward(const Tensor& x, const Tensor& w, con
     constexpr int64_t N = decltype(width)::value;
     const int64_t W = N > 0 ? N : D;
     at::parallel_for(0, G, 64, [&](int64_t g0, int64_t g1) {
-      T fixed[N > 0 ? N : 1];
-      std::vector<T> heap(N > 0 ? 0 : W);
-      T* sum = N > 0 ? fixed : heap.data();
+      constexpr int64_t NS = N;
+      Scratch<T, NS> scratch(W);
+      T* sum = scratch.data();
       for (int64_t g = g0; g < g1; ++g) {
         const T* xg = xs + g * L * W;
         T* ag = as + g * L;
@@ -632,9 +623,9 @@ std::vector<Tensor> attention_pool_backward(const Tensor& dpooled, const Tensor&
     sums = chunked_sum(G, W + 1, [&](int64_t g0, int64_t g1, double* acc) {
       std::vector<T> q(L);
       // a group's sum(q v), and a row's gradient before the mask: on the stack for a fixed width
-      T fixed[N > 0 ? 2 * N : 1];
-      std::vector<T> heap(N > 0 ? 0 : 2 * W);
-      T* part = N > 0 ? fixed : heap.data();
+      constexpr int64_t NS = 2 * N;
+      Scratch<T, NS> scratch(2 * W);
+      T* part = scratch.data();
       T* grad = part + W;
       for (int64_t g = g0; g < g1; ++g) {
         const T* xg = xs + g * L * W;

@@ -31,8 +31,8 @@ from typing import Any
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.nn.parallel import DistributedDataParallel
 from torch.nn.modules.batchnorm import _BatchNorm
+from torch.nn.parallel import DistributedDataParallel
 
 
 class _BatchStatistics(torch.autograd.Function):
@@ -125,7 +125,9 @@ class LocalExchange:
                 time.sleep(1e-4)
         with self.lock:  # after every count's writer released it: their numbers are visible
             if (sizes != n).any():  # the processes' calls out of step: a statistic for a gradient
-                raise RuntimeError(f"sync_batchnorm: the processes exchanged {sizes.tolist()} numbers at once")
+                raise RuntimeError(
+                    f"sync_batchnorm: the processes exchanged {sizes.tolist()} numbers at once"
+                )
         return slots[:, :n].to(t.dtype, copy=True)
 
     def mean(self, flat: torch.Tensor, rank: int) -> torch.Tensor:
