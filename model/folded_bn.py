@@ -66,7 +66,7 @@ def fold(
     """x's moments (the whole batch's when `sync`), y's batch statistics from them, the folded weights;
     sx: x's column sums in float64, where the layer that wrote x summed them already."""
     rows, i = x.shape  # x [M, I]
-    sx = kernels.relu_grad_sums(x)[1] if sx is None else sx  # [I]
+    sx = kernels.relu_grad_sums(x)[1] if sx is None else sx  # [I]: x's column sums (no mask: x itself)
     sxx = (x.t() @ x).double()  # [I, I]
     moments = sync_batchnorm.total(torch.cat([sx, sxx.flatten(), sx.new_tensor([rows])]), sync)
     count = moments[-1]

@@ -75,7 +75,7 @@ def relu_grad_sums(grad: torch.Tensor, out: torch.Tensor | None = None) -> tuple
     """grad [M, C] where out > 0 and 0 elsewhere (the gradient through a ReLU whose output is `out`),
     or grad itself where `out` is None, and its column sums [C] in float64: one pass (model/folded_bn.py's
     sums of x and of its gradients)."""
-    grad = grad.contiguous()
+    grad, out = grad.contiguous(), None if out is None else out.contiguous()
     if takes(grad):
         dz, sums = torch.ops.pepnet.relu_grad_sums(grad, out)
         return dz, sums
