@@ -13,9 +13,10 @@ machine's noise falls on all alike:
   fused kernels of model/kernels.cpp) and the freed memory kept
   (model/memory.py);
 - "faster ops, 2 x 1 thread": `pepnet train`'s default, two processes of one
-  thread with 16 windows each in DistributedDataParallel (gloo on loopback),
-  BatchNorm over the whole batch (model/sync_batchnorm.py), the freed memory
-  kept; a step ends when both have applied the averaged gradients.
+  thread with 16 windows each in DistributedDataParallel, BatchNorm over the
+  whole batch and the gradients' average both through shared memory
+  (model/sync_batchnorm.py), the freed memory kept; a step ends when both
+  have applied the averaged gradients.
 All start from the same weights and take the same batch. Prints the median step
 time, windows per second, the ratio to the baseline and where a step's time goes
 (forward, backward with the gradients' all-reduce, optimiser), then the floor:
@@ -87,7 +88,7 @@ def _worker(rank: int, setup: str, variant: str, size: int, port: int, pipes, ex
     """One process of a set-up: a step each time it is asked. The baseline runs as 075a600 ran (2
     threads, the plain forms, glibc's default allocator); the others as `pepnet train` runs now,
     keeping freed memory (model/memory.py), and the default in DDP with BatchNorm's statistics
-    gathered through shared memory."""
+    and the gradients' average through shared memory."""
     import torch.distributed as dist
 
     if setup != BASELINE:

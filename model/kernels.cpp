@@ -101,13 +101,15 @@ std::vector<double> row_sums(int64_t M, int64_t width, Row row) {
 
 // ---- grouping: x[b, s, k] = (alpha * (f[n_k] - f[c_s]) / (std_b + eps) + beta, f[c_s]) ----------
 
-template <typename T>
+// W: C where with_width made it a constant, else 0
+template <typename T, int64_t W>
 struct Groups {
   const T* f;          // [B, N, C] features of the previous stage's points
   const int64_t* nbr;  // [B, S, K] neighbour indices into N
   const int64_t* ctr;  // [B, S] centroid indices into N
   int64_t B, N, C, S, K;
-  const T* row(int64_t b, int64_t i) const { return f + (b * N + i) * C; }
+  int64_t width() const { return W > 0 ? W : C; }
+  const T* row(int64_t b, int64_t i) const { return f + (b * N + i) * width(); }
   const T* neighbour(int64_t b, int64_t s, int64_t k) const { return row(b, nbr[(b * S + s) * K + k]); }
   const T* centre(int64_t b, int64_t s) const { return row(b, ctr[b * S + s]); }
 };
@@ -122,8 +124,8 @@ void check_groups(const Tensor& feats, const Tensor& nbr, const Tensor& ctr) {
               "neighbours [B, S, K] and centres [B, S] must match feats [B, N, C]");
 }
 
-template <typename T>
-Groups<T> groups(const Tensor& feats, const Tensor& nbr, const Tensor& ctr) {
+template <typename T, int64_t W>
+Groups<T, W> groups(const Tensor& feats, const Tensor& nbr, const Tensor& ctr) {
   check_groups(feats, nbr, ctr);
   return {feats.data_ptr<T>(), nbr.data_ptr<int64_t>(), ctr.data_ptr<int64_t>(), feats.size(0),
           feats.size(1), feats.size(2), nbr.size(1), nbr.size(2)};
@@ -142,18 +144,16 @@ std::vector<Tensor> group_affine_forward(const Tensor& feats, const Tensor& nbr,
   Tensor stats = at::empty({feats.size(0), 2}, feats.options());
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "group_affine_forward", [&] {
     using T = scalar_t;
-    const auto g = groups<T>(feats, nbr, ctr);
-    const int64_t B = g.B, S = g.S, K = g.K;
     const T* a = alpha.data_ptr<T>();
     const T* be = beta.data_ptr<T>();
     T* out = x.data_ptr<T>();
     T* st = stats.data_ptr<T>();
-    std::vector<double> scale(B);
-    with_width(g.C, [&](auto width) {
+    with_width(feats.size(2), [&](auto width) {
     constexpr int64_t N = decltype(width)::value;
-    const int64_t C = N > 0 ? N : g.C;
-    const auto row = [&](int64_t b, int64_t i) { return g.f + (b * g.N + i) * C; };
+    const auto g = groups<T, N>(feats, nbr, ctr);
+    const int64_t B = g.B, S = g.S, K = g.K, C = g.width();
     const double n = double(S * K * C);
+    std::vector<double> scale(B);
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
       constexpr int64_t NS = 2 * N;  // a group's sums per channel, in its own precision
       Scratch<T, NS> scratch(2 * C);
@@ -162,10 +162,10 @@ std::vector<Tensor> group_affine_forward(const Tensor& feats, const Tensor& nbr,
       for (int64_t b = b0; b < b1; ++b) {
         double sum = 0, squares = 0;  // the offsets' sum and sum of squares
         for (int64_t s = 0; s < S; ++s) {
-          const T* c = row(b, g.ctr[b * S + s]);
+          const T* c = g.centre(b, s);
           _Pragma("omp simd") for (int64_t j = 0; j < 2 * C; ++j) gs[j] = 0;
           for (int64_t k = 0; k < K; ++k) {
-            const T* p = row(b, g.nbr[(b * S + s) * K + k]);
+            const T* p = g.neighbour(b, s, k);
             _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) {
               const T o = p[j] - c[j];
               gs[j] += o;
@@ -190,9 +190,9 @@ std::vector<Tensor> group_affine_forward(const Tensor& feats, const Tensor& nbr,
       for (int64_t i = i0; i < i1; ++i) {
         const int64_t b = i / S, s = i % S;
         for (int64_t j = 0; j < C; ++j) w[j] = T(a[j] * scale[b]);  // alpha / (std + eps)
-        const T* c = row(b, g.ctr[b * S + s]);
+        const T* c = g.centre(b, s);
         for (int64_t k = 0; k < K; ++k) {
-          const T* p = row(b, g.nbr[(b * S + s) * K + k]);
+          const T* p = g.neighbour(b, s, k);
           T* o = out + ((i * K) + k) * 2 * C;
           _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) o[j] = (p[j] - c[j]) * w[j] + be[j];
           _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) o[C + j] = c[j];
@@ -218,19 +218,18 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
   Tensor dalpha = at::empty_like(alpha), dbeta = at::empty_like(alpha);
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "group_affine_backward", [&] {
     using T = scalar_t;
-    const auto g = groups<T>(feats, nbr, ctr);
-    const int64_t B = g.B, S = g.S, K = g.K;
+    const int64_t B = feats.size(0), channels = feats.size(2);
     const T* a = alpha.data_ptr<T>();
     const T* st = stats.data_ptr<T>();
     const T* d = dx.data_ptr<T>();
     T* df = dfeats.data_ptr<T>();
     // per sample and channel: r = sum(dx_norm * offset), q = sum(dx_norm), where dx_norm is the
     // gradient at the normalised offsets (dx's first C channels)
-    std::vector<double> r(B * g.C, 0.0), q(B * g.C, 0.0), coef(B);
-    with_width(g.C, [&](auto width) {
+    std::vector<double> r(B * channels, 0.0), q(B * channels, 0.0), coef(B);
+    with_width(channels, [&](auto width) {
     constexpr int64_t N = decltype(width)::value;
-    const int64_t C = N > 0 ? N : g.C;
-    const auto row = [&](int64_t b, int64_t i) { return g.f + (b * g.N + i) * C; };
+    const auto g = groups<T, N>(feats, nbr, ctr);
+    const int64_t S = g.S, K = g.K, C = g.width();
     const double n = double(S * K * C);
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
       constexpr int64_t NS = 2 * N;  // a group's sums per channel, in its own precision
@@ -241,10 +240,10 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
         double* rb = &r[b * C];
         double* qb = &q[b * C];
         for (int64_t s = 0; s < S; ++s) {
-          const T* c = row(b, g.ctr[b * S + s]);
+          const T* c = g.centre(b, s);
           _Pragma("omp simd") for (int64_t j = 0; j < 2 * C; ++j) gr[j] = 0;
           for (int64_t k = 0; k < K; ++k) {
-            const T* p = row(b, g.nbr[(b * S + s) * K + k]);
+            const T* p = g.neighbour(b, s, k);
             const T* dk = d + (((b * S + s) * K) + k) * 2 * C;
             _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) {
               gr[j] += dk[j] * (p[j] - c[j]);
@@ -274,11 +273,11 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
         const T mean = st[2 * b], k1 = T(coef[b]);
         T* dfb = df + b * g.N * C;
         for (int64_t s = 0; s < S; ++s) {
-          const T* c = row(b, g.ctr[b * S + s]);
+          const T* c = g.centre(b, s);
           _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) dc[j] = 0;
           for (int64_t k = 0; k < K; ++k) {
             const int64_t i = g.nbr[(b * S + s) * K + k];
-            const T* p = row(b, i);
+            const T* p = g.row(b, i);
             const T* dk = d + (((b * S + s) * K) + k) * 2 * C;
             T* dp = dfb + i * C;
             _Pragma("omp simd") for (int64_t j = 0; j < C; ++j) {
@@ -293,7 +292,7 @@ std::vector<Tensor> group_affine_backward(const Tensor& dx, const Tensor& feats,
       }
     });
     });
-    const int64_t C = g.C;
+    const int64_t C = channels;
     T* da = dalpha.data_ptr<T>();
     T* db = dbeta.data_ptr<T>();
     for (int64_t j = 0; j < C; ++j) {

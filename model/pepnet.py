@@ -33,11 +33,12 @@ class LinearBN(nn.Module):
         shape = x.shape
         flat = x.reshape(-1, shape[-1])
         res = None if residual is None else residual.reshape(flat.shape[0], -1)
-        fast = self.training and train_ops.enabled()
         if self.folds(x):
             return folded_bn.linear_bn(flat, self.linear, self.bn, relu, res).reshape(*shape[:-1], -1)
         y = self.bn(
-            train_ops.linear(flat, self.linear.weight, self.linear.bias) if fast else self.linear(flat)
+            train_ops.linear(flat, self.linear.weight, self.linear.bias)
+            if train_ops.active(self)
+            else self.linear(flat)
         )
         if res is not None:
             y = res + y
@@ -51,8 +52,7 @@ class LinearBN(nn.Module):
         saves the passes over the wide output. Its variance from x^T x needs fp32 or better: not
         under bf16 autocast."""
         widening = self.linear.in_features < self.linear.out_features
-        fast = self.training and train_ops.enabled()
-        return fast and widening and not torch.is_autocast_enabled(x.device.type)
+        return train_ops.active(self) and widening and not torch.is_autocast_enabled(x.device.type)
 
     def after_affine(self, units: torch.Tensor, affine: GeometricAffine) -> torch.Tensor:
         """relu(self(affine's output)) in training, from affine.units [..., 2C]: alpha and beta fold
@@ -75,7 +75,7 @@ class ResidualBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, relu: bool = True) -> torch.Tensor:
         """relu: False leaves the final ReLU to the caller (a pooling that applies it as it reads)."""
-        if self.training and train_ops.enabled():
+        if train_ops.active(self):
             if self.expand.folds(x) and kernels.takes(x):  # the block's step as one function
                 flat = x.reshape(-1, x.shape[-1])
                 return residual_block.residual_block(self, flat, relu).view_as(x)
@@ -101,12 +101,12 @@ class GeometricAffine(nn.Module):
         self, feats: torch.Tensor, centre_idx: torch.Tensor, neighbours: torch.Tensor
     ) -> torch.Tensor:
         # feats [B, N, C]; centre_idx [B, S] and neighbours [B, S, K] index its points
-        if self.training and train_ops.enabled() and kernels.takes(feats):
+        if train_ops.active(self) and kernels.takes(feats):
             return kernels.group_affine(feats, centre_idx, neighbours, self.alpha, self.beta, self.EPS)
         grouped, centre = gather_points(feats, neighbours), gather_points(feats, centre_idx)
         b, _, k, _ = grouped.shape  # grouped [B, S, K, C], centre [B, S, C]
         offsets = grouped - centre.unsqueeze(2)
-        if self.training and train_ops.enabled():
+        if train_ops.active(self):
             std = train_ops.per_sample_std(offsets).reshape(b, 1, 1, 1)
         else:
             std = offsets.reshape(b, -1).std(dim=-1).reshape(b, 1, 1, 1)  # one std per sample
@@ -136,12 +136,12 @@ class AttentionPool(nn.Module):
 
     def forward(self, x: torch.Tensor, relu: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """relu?(x) [..., L, D] pooled over L (the second-to-last axis) -> [..., D], the weights [..., L]."""
-        if self.training and train_ops.enabled() and kernels.takes(x):
+        if train_ops.active(self) and kernels.takes(x):
             return kernels.attention_pool(x, self.score, relu)
         if relu:
             x = F.relu(x)
         weights = torch.softmax(self.score(x), dim=-2)  # [..., L, 1]
-        if self.training and train_ops.enabled():
+        if train_ops.active(self):
             return train_ops.attention_pool(weights, x), weights.squeeze(-1)
         # A batched [1, L] x [L, D] product: no [..., L, D] temporary for weights * x.
         return (weights.transpose(-1, -2) @ x).squeeze(-2), weights.squeeze(-1)

@@ -19,7 +19,7 @@ cores with AVX2 (bench/bench_train.py, docs/RESULTS.md, training speed):
 On the CPU, where model/kernels.cpp is built, its loops take the place of
 the last two (the grouping and the pooling whole); these serve GPUs.
 
-The network takes these forms when `self.training and train_ops.enabled()`;
+The network takes these forms where `train_ops.active(module)` (training, and not `plain()`);
 `plain()` turns them off for a block of code: the benchmark's baseline step
 and the tests that compare the two forms.
 """
@@ -31,6 +31,7 @@ from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 _enabled = True
 _onednn = torch.backends.mkldnn.is_available()
@@ -47,8 +48,9 @@ def plain() -> Iterator[None]:
         _enabled = was
 
 
-def enabled() -> bool:
-    return _enabled
+def active(module: nn.Module) -> bool:
+    """Whether `module` takes the training forms now: in training, and not within `plain()`."""
+    return module.training and _enabled
 
 
 def product(
